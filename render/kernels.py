@@ -1,0 +1,303 @@
+"""Compiled per-pixel kernels of the preprocessing (numba, no JAX): one pass each, no temporaries.
+
+Rendering a 128 x 128 depth crop takes well under a millisecond here, so the per-pixel numpy work
+around it (a dozen full-image passes) would dominate data generation. These loops do the same
+arithmetic as their docstrings state, in a single sweep over the object's bounding box. They are
+the only implementation (``render.preprocess`` wraps them); tests check them against analytic
+answers and independent numpy code. Compiled code is cached next to this file on first use.
+
+Intrinsics are passed as ``fx, fy, cx, cy`` (pixels) with pixel centres at ``+0.5``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, nogil=True, fastmath=False)
+
+
+@_jit
+def mask_bbox(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    """Rows [r0, r1) and columns [c0, c1) of the mask's bounding box grown by ``pad``."""
+    h, w = mask.shape
+    r0, r1, c0, c1 = h, -1, w, -1
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j]:
+                r0 = min(r0, i)
+                r1 = max(r1, i)
+                c0 = min(c0, j)
+                c1 = max(c1, j)
+    if r1 < 0:
+        return 0, 0, 0, 0
+    return max(r0 - pad, 0), min(r1 + pad + 1, h), max(c0 - pad, 0), min(c1 + pad + 1, w)
+
+
+@_jit
+def gaussian_taps(sigma: float, radius: int) -> np.ndarray:
+    taps = np.empty(2 * radius + 1, dtype=np.float32)
+    total = 0.0
+    for k in range(-radius, radius + 1):
+        taps[k + radius] = math.exp(-0.5 * (k / sigma) ** 2)
+        total += taps[k + radius]
+    for k in range(2 * radius + 1):
+        taps[k] /= total
+    return taps
+
+
+@_jit
+def smoothed_depth(
+    depth: np.ndarray,
+    valid: np.ndarray,
+    sigma: float,
+    radius: int,
+    r0: int,
+    r1: int,
+    c0: int,
+    c1: int,
+) -> np.ndarray:
+    """Normalised convolution ``G*(z v) / G*v`` over rows r0:r1, cols c0:c1 (0 where G*v ~ 0).
+
+    ``G`` is a separable Gaussian of ``sigma`` pixels truncated at ``radius``, zero outside the
+    image (as ``scipy.ndimage.gaussian_filter(mode='constant', truncate=radius/sigma)``).
+    """
+    h, w = depth.shape
+    taps = gaussian_taps(sigma, radius)
+    # Horizontal pass on rows that the vertical pass will read.
+    hr0, hr1 = max(r0 - radius, 0), min(r1 + radius, h)
+    num_h = np.zeros((hr1 - hr0, c1 - c0), dtype=np.float32)
+    den_h = np.zeros((hr1 - hr0, c1 - c0), dtype=np.float32)
+    for i in range(hr0, hr1):
+        for j in range(c0, c1):
+            num = np.float32(0.0)
+            den = np.float32(0.0)
+            for k in range(-radius, radius + 1):
+                jj = j + k
+                if 0 <= jj < w and valid[i, jj]:
+                    num += taps[k + radius] * depth[i, jj]
+                    den += taps[k + radius]
+            num_h[i - hr0, j - c0] = num
+            den_h[i - hr0, j - c0] = den
+    out = np.zeros((r1 - r0, c1 - c0), dtype=np.float32)
+    for i in range(r0, r1):
+        for j in range(c1 - c0):
+            num = np.float32(0.0)
+            den = np.float32(0.0)
+            for k in range(-radius, radius + 1):
+                ii = i + k
+                if hr0 <= ii < hr1:
+                    num += taps[k + radius] * num_h[ii - hr0, j]
+                    den += taps[k + radius] * den_h[ii - hr0, j]
+            if den > 1e-4:
+                out[i - r0, j] = num / den
+    return out
+
+
+@_jit
+def surface_normals(
+    depth: np.ndarray,
+    mask: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    sigma: float,
+    radius: int,
+) -> np.ndarray:
+    """(H, W, 3) float32 unit normals facing the camera on ``mask & depth > 0``, else 0.
+
+    Depth is smoothed by :func:`smoothed_depth`; derivatives are central differences (one-sided
+    at the box edge, as ``np.gradient``); with ``(x, y, 1)`` the pixel's ray,
+    ``n ~ (fx z_u, fy z_v, -(z + fx x z_u + fy y z_v))`` (``dP/dv x dP/du`` for
+    ``P = z (x, y, 1)``).
+    """
+    h, w = depth.shape
+    valid = mask & (depth > 0)
+    normals = np.zeros((h, w, 3), dtype=np.float32)
+    r0, r1, c0, c1 = mask_bbox(valid, radius + 2)
+    if r1 <= r0:
+        return normals
+    z = smoothed_depth(depth, valid, sigma, radius, r0, r1, c0, c1)
+    bh, bw = r1 - r0, c1 - c0
+    for i in range(r0, r1):
+        for j in range(c0, c1):
+            if not valid[i, j]:
+                continue
+            a, b = i - r0, j - c0
+            if bw == 1:
+                z_u = 0.0
+            elif b == 0:
+                z_u = z[a, 1] - z[a, 0]
+            elif b == bw - 1:
+                z_u = z[a, b] - z[a, b - 1]
+            else:
+                z_u = 0.5 * (z[a, b + 1] - z[a, b - 1])
+            if bh == 1:
+                z_v = 0.0
+            elif a == 0:
+                z_v = z[1, b] - z[0, b]
+            elif a == bh - 1:
+                z_v = z[a, b] - z[a - 1, b]
+            else:
+                z_v = 0.5 * (z[a + 1, b] - z[a - 1, b])
+            x = (j + 0.5 - cx) / fx
+            y = (i + 0.5 - cy) / fy
+            n_x = fx * z_u
+            n_y = fy * z_v
+            n_z = -(z[a, b] + n_x * x + n_y * y)
+            norm = math.sqrt(n_x * n_x + n_y * n_y + n_z * n_z)
+            if norm > 1e-12:
+                normals[i, j, 0] = n_x / norm
+                normals[i, j, 1] = n_y / norm
+                normals[i, j, 2] = n_z / norm
+    return normals
+
+
+@_jit
+def masked_points(
+    depth: np.ndarray, mask: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of ``mask & depth > 0`` and their camera-frame points.
+
+    Returns:
+        rows (N,), cols (N,) int64 and points (N, 3) float64 in metres.
+    """
+    h, w = depth.shape
+    n = 0
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j] and depth[i, j] > 0:
+                n += 1
+    rows = np.empty(n, dtype=np.int64)
+    cols = np.empty(n, dtype=np.int64)
+    points = np.empty((n, 3), dtype=np.float64)
+    k = 0
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j] and depth[i, j] > 0:
+                z = np.float64(depth[i, j])
+                rows[k], cols[k] = i, j
+                points[k, 0] = (j + 0.5 - cx) / fx * z
+                points[k, 1] = (i + 0.5 - cy) / fy * z
+                points[k, 2] = z
+                k += 1
+    return rows, cols, points
+
+
+@_jit
+def visible_points(
+    points: np.ndarray,
+    normals: np.ndarray,
+    depth: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    tolerance: float,
+) -> np.ndarray:
+    """(N,) bool: camera-frame surface points (N, 3) with normals (N, 3) seen in ``depth``.
+
+    A point is visible when it faces the camera (``n . p < 0``), projects inside the image onto
+    a pixel with a return, and lies within ``tolerance`` metres of that pixel's depth.
+    """
+    h, w = depth.shape
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for k in range(points.shape[0]):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        if pz <= 0 or normals[k, 0] * px + normals[k, 1] * py + normals[k, 2] * pz >= 0:
+            continue
+        u = math.floor(fx * px / pz + cx)
+        v = math.floor(fy * py / pz + cy)
+        if 0 <= u < w and 0 <= v < h:
+            d = depth[v, u]
+            out[k] = d > 0 and abs(pz - d) < tolerance
+    return out
+
+
+@_jit
+def posed_surface(
+    points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray, scale: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical surface points/normals (N, 3) -> camera frame after per-axis ``scale``, ``R, t``.
+
+    Points ``R (s * p) + t``; normals ``R (n / s)`` renormalised (the inverse transpose of the
+    scale).
+    """
+    n = points.shape[0]
+    out_p = np.empty((n, 3), dtype=np.float64)
+    out_n = np.empty((n, 3), dtype=np.float64)
+    for k in range(n):
+        sx, sy, sz = points[k, 0] * scale[0], points[k, 1] * scale[1], points[k, 2] * scale[2]
+        mx, my, mz = normals[k, 0] / scale[0], normals[k, 1] / scale[1], normals[k, 2] / scale[2]
+        norm = 0.0
+        for r in range(3):
+            out_p[k, r] = R[r, 0] * sx + R[r, 1] * sy + R[r, 2] * sz + t[r]
+            out_n[k, r] = R[r, 0] * mx + R[r, 1] * my + R[r, 2] * mz
+            norm += out_n[k, r] * out_n[k, r]
+        norm = math.sqrt(norm)
+        for r in range(3):
+            out_n[k, r] /= norm
+    return out_p, out_n
+
+
+@_jit
+def footprint_centroid(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(3,) expected mean of a pinhole view's mask points from surface samples (N, 3).
+
+    Front-facing samples are weighted by the image area their (equal) surface patches cover,
+    ``cos(incidence) * r / z^3``; exact for convex objects.
+    """
+    acc = np.zeros(3)
+    total = 0.0
+    for k in range(points.shape[0]):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        r = math.sqrt(px * px + py * py + pz * pz)
+        cos_incidence = -(normals[k, 0] * px + normals[k, 1] * py + normals[k, 2] * pz) / r
+        if cos_incidence > 0 and pz > 0:
+            weight = cos_incidence * r / (pz * pz * pz)
+            acc[0] += weight * px
+            acc[1] += weight * py
+            acc[2] += weight * pz
+            total += weight
+    return acc / total
+
+
+@_jit
+def points_and_vdnoc(
+    depth: np.ndarray, mask: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points and VD-NOC (eq. 1) of the pixels of ``mask & depth > 0``.
+
+    Returns:
+        points (H, W, 3) float64 metres and vdnoc (H, W, 3) float32, both 0 off the mask;
+        centre (3,) = (max + min) / 2 and extent (3,) = max |p - centre| = (max - min) / 2 per
+        axis (at least 1e-6) of the mask's points. VD-NOC is ``(p - centre) / extent`` with z
+        negated (nearer is positive).
+    """
+    h, w = depth.shape
+    points = np.zeros((h, w, 3), dtype=np.float64)
+    vdnoc = np.zeros((h, w, 3), dtype=np.float32)
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j] and depth[i, j] > 0:
+                z = np.float64(depth[i, j])
+                points[i, j, 0] = (j + 0.5 - cx) / fx * z
+                points[i, j, 1] = (i + 0.5 - cy) / fy * z
+                points[i, j, 2] = z
+                for r in range(3):
+                    lo[r] = min(lo[r], points[i, j, r])
+                    hi[r] = max(hi[r], points[i, j, r])
+    center = (hi + lo) / 2
+    extent = np.maximum((hi - lo) / 2, 1e-6)
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j] and depth[i, j] > 0:
+                vdnoc[i, j, 0] = (points[i, j, 0] - center[0]) / extent[0]
+                vdnoc[i, j, 1] = (points[i, j, 1] - center[1]) / extent[1]
+                vdnoc[i, j, 2] = -(points[i, j, 2] - center[2]) / extent[2]
+    return points, vdnoc, center, extent

@@ -1,0 +1,178 @@
+"""A dataset directory: manifest, stored canonical objects, atomic file writes.
+
+```
+DIR/manifest.json         config, seed, versions, intrinsics, objects, sample and shard counts
+DIR/objects/<id>.ply      canonical mesh of every object (metres, canonical frame)
+DIR/objects/<id>.npz      the same mesh plus surface points/normals and grasp annotations
+DIR/shards/NNNNN.zip      samples (render.shards)
+```
+
+Everything in the directory is a pure function of the config; two machines writing the same
+dataset write identical manifests and object files.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+
+import ml_collections
+import numpy as np
+import trimesh
+
+from dgcmjax.config import config_to_json
+from render.objects import GraspAnnotation, ObjectModel
+from render.shards import FORMAT
+
+MANIFEST = "manifest.json"
+
+
+class DatasetError(RuntimeError):
+    """A dataset directory that cannot be used as asked; the message says why and what to do."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def software_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("dgcmjax", "numpy", "scipy", "mujoco", "trimesh", "manifold3d"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    return versions
+
+
+def object_entry(obj: ObjectModel) -> dict:
+    return {
+        "object_id": obj.object_id,
+        "class_name": obj.class_name,
+        "symmetry": obj.symmetry,
+        "source": obj.source,
+        "params": obj.params,
+        "mesh": f"objects/{obj.object_id}.ply",
+        "arrays": f"objects/{obj.object_id}.npz",
+        "num_surface_points": len(obj.surface_points),
+        "extents_m": [float(x) for x in obj.mesh.extents],
+    }
+
+
+def build_manifest(
+    config: ml_collections.ConfigDict,
+    objects: Sequence[ObjectModel],
+    num_samples: int,
+    num_shards: int,
+) -> dict:
+    return {
+        "format": FORMAT,
+        "config": json.loads(config_to_json(config)),
+        "seed": int(config.seed),
+        "versions": software_versions(),
+        "intrinsics": dict(config.camera),
+        "crop_size": int(config.crop_size),
+        "depth_resolution_m": float(config.depth_resolution_m),
+        "num_samples": int(num_samples),
+        "num_shards": int(num_shards),
+        "samples_per_shard": -(-num_samples // num_shards),
+        "objects": [object_entry(o) for o in objects],
+    }
+
+
+def check_compatible(existing: dict, manifest: dict, root: Path) -> None:
+    """Refuse to add shards to a directory made from another config (or shard split)."""
+    keys = ("config", "num_shards", "format")
+    diff = [k for k in keys if existing.get(k) != manifest.get(k)]
+    if not diff:
+        return
+    fields = []
+    if "config" in diff:
+        old, new = existing.get("config", {}), manifest["config"]
+        fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    raise DatasetError(
+        f"{root} already holds a dataset made with a different "
+        f"{', '.join(diff)}{f' (fields: {fields})' if fields else ''}; use another --out "
+        "directory, or delete this one to regenerate it"
+    )
+
+
+def write_manifest(root: Path, manifest: dict) -> None:
+    atomic_write_bytes(root / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True).encode())
+
+
+def read_manifest(root: Path) -> dict:
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        raise DatasetError(
+            f"{root} is not a dataset directory ({MANIFEST} is missing): generate one with "
+            "`python -m render.generate --config configs/data/smoke.py --out DIR`"
+        )
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path} is corrupt ({err}): regenerate the dataset") from err
+
+
+# -- objects -----------------------------------------------------------------------------------
+def save_object(root: Path, obj: ObjectModel) -> None:
+    """Write the object's PLY (for people and other tools) and NPZ (for fast reloading)."""
+    root = Path(root)
+    ply = trimesh.exchange.ply.export_ply(obj.mesh, encoding="binary")
+    atomic_write_bytes(root / "objects" / f"{obj.object_id}.ply", ply)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        vertices=np.asarray(obj.mesh.vertices, dtype=np.float64),
+        faces=np.asarray(obj.mesh.faces, dtype=np.int64),
+        surface_points=obj.surface_points,
+        surface_normals=obj.surface_normals,
+        grasp_poses=np.array([g.T_obj_grasp for g in obj.grasps]).reshape(-1, 4, 4),
+        grasp_widths=np.array([g.width for g in obj.grasps], dtype=np.float64),
+        grasp_kinds=np.array([g.kind for g in obj.grasps], dtype=str),
+    )
+    atomic_write_bytes(root / "objects" / f"{obj.object_id}.npz", buf.getvalue())
+
+
+def load_object(root: Path, entry: dict) -> ObjectModel:
+    """The stored :class:`ObjectModel` of a manifest entry."""
+    path = Path(root) / entry["arrays"]
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as err:
+        raise DatasetError(
+            f"object file {path} is missing or corrupt ({err}): regenerate the "
+            "dataset (objects are rewritten by render.generate)"
+        ) from err
+    mesh = trimesh.Trimesh(arrays["vertices"], arrays["faces"], process=False)
+    grasps = tuple(
+        GraspAnnotation(T, float(w), str(k))
+        for T, w, k in zip(
+            arrays["grasp_poses"], arrays["grasp_widths"], arrays["grasp_kinds"], strict=True
+        )
+    )
+    return ObjectModel(
+        object_id=entry["object_id"],
+        class_name=entry["class_name"],
+        mesh=mesh,
+        symmetry=entry["symmetry"],
+        grasps=grasps,
+        surface_points=arrays["surface_points"],
+        surface_normals=arrays["surface_normals"],
+        source=entry["source"],
+        params=entry["params"],
+    )

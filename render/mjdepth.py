@@ -1,0 +1,150 @@
+"""Off-screen MuJoCo depth and segmentation rendering with exact pinhole intrinsics.
+
+A thin owner of one OpenGL context, one ``MjrContext`` and one ``MjvScene`` for a model, like
+``mujoco.Renderer``, plus what data generation needs and ``mujoco.Renderer`` does not offer:
+per-call intrinsics on a fixed camera, mesh re-upload after ``model.mesh_vert`` changes, and a
+clear error when no OpenGL back end can start.
+
+Intrinsics follow DESIGN.md section 5: with ``cam_sensorsize == cam_resolution == (W, H)`` one
+sensor unit is one pixel, ``cam_intrinsic = [fx, fy, W/2 - cx, H/2 - cy]``; a camera with
+``xyaxes="1 0 0 0 -1 0"`` in its body has OpenCV axes in that body's frame.
+"""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numpy as np
+
+# System packages that provide the OpenGL back ends MuJoCo can use off-screen (Debian names).
+GL_PACKAGES = {
+    "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglx-mesa0",
+    "osmesa": "libosmesa6",
+    "glfw": "libglfw3 and a display",
+}
+
+
+class RenderingUnavailableError(RuntimeError):
+    """No OpenGL context could be created for off-screen rendering."""
+
+
+def _gl_context(width: int, height: int) -> mujoco.GLContext:
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    try:
+        context = mujoco.GLContext(width, height)
+    except Exception as err:  # the back ends raise a zoo of types (ImportError, EGLError, ...)
+        packages = GL_PACKAGES.get(backend, GL_PACKAGES["egl"])
+        raise RenderingUnavailableError(
+            f"MuJoCo could not create an off-screen OpenGL context with MUJOCO_GL={backend!r} "
+            f"({type(err).__name__}: {err}). Install the system packages: "
+            f"`apt-get install -y {packages}` (Mesa renders on the CPU, no GPU needed), or set "
+            "MUJOCO_GL to another back end (egl, osmesa)."
+        ) from err
+    return context
+
+
+class OffscreenRenderer:
+    """Depth and segmentation images of one model's cameras at a fixed size ``height x width``.
+
+    Not thread-safe; one per process (the OpenGL context is bound to the creating thread).
+    """
+
+    def __init__(self, model: mujoco.MjModel, width: int, height: int) -> None:
+        if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
+            raise ValueError(
+                f"model's offscreen buffer {model.vis.global_.offwidth}x"
+                f"{model.vis.global_.offheight} is smaller than {width}x{height}: set "
+                "<visual><global offwidth offheight> (or spec.visual.global_) to at least that"
+            )
+        self.model = model
+        self.width, self.height = int(width), int(height)
+        self._gl = _gl_context(self.width, self.height)
+        self._gl.make_current()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max(100, 2 * model.ngeom))
+        self.option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+        self._raw = np.empty((self.height, self.width), dtype=np.float32)
+        self._seg_rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+
+    # -- camera --------------------------------------------------------------------------------
+    def set_intrinsics(self, camera_id: int, K: np.ndarray) -> None:
+        """Make camera ``camera_id`` an exact pinhole with (3, 3) ``K`` at this renderer's size."""
+        w, h = self.width, self.height
+        self.model.cam_resolution[camera_id] = (w, h)
+        self.model.cam_sensorsize[camera_id] = (w, h)
+        self.model.cam_intrinsic[camera_id] = (K[0, 0], K[1, 1], w / 2 - K[0, 2], h / 2 - K[1, 2])
+
+    def upload_mesh(self, mesh_id: int) -> None:
+        """Send ``model.mesh_vert`` of one mesh to the GL context again after editing it."""
+        self._gl.make_current()
+        mujoco.mjr_uploadMesh(self.model, self._con, mesh_id)
+
+    # -- images --------------------------------------------------------------------------------
+    def _draw(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption | None) -> None:
+        self._camera.fixedcamid = camera_id
+        mujoco.mjv_updateScene(
+            self.model,
+            data,
+            option or self.option,
+            None,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
+        # Flat id colours: no lighting work, and exact ids for segmentation.
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        self._gl.make_current()
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+
+    def depth(
+        self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption | None = None
+    ) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis in metres; 0 where nothing is hit."""
+        self._draw(data, camera_id, option)
+        mujoco.mjr_readPixels(None, self._raw, self._rect, self._con)
+        extent = self.model.stat.extent
+        near = np.float32(self.model.vis.map.znear * extent)
+        far = np.float32(self.model.vis.map.zfar * extent)
+        # Reversed-Z perspective: window depth d in [0, 1] (1 at near) -> metric z.
+        c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        z = (np.float64(d) / (self._raw.astype(np.float64) + np.float64(c))).astype(np.float32)
+        z[self._raw <= 0.0] = 0.0  # cleared to the far plane
+        z[z >= far * 0.9999] = 0.0
+        return np.flipud(z).copy()
+
+    def segmentation(
+        self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption | None = None
+    ) -> np.ndarray:
+        """(H, W) int32 geom id seen by each pixel; -1 where nothing is hit."""
+        self._draw(data, camera_id, option)
+        mujoco.mjr_readPixels(self._seg_rgb, None, self._rect, self._con)
+        rgb = self._seg_rgb.astype(np.int32)
+        seg_id = rgb[..., 0] + rgb[..., 1] * 256 + rgb[..., 2] * 65536 - 1
+        geom_of_segid = np.full(self._scene.ngeom + 1, -1, dtype=np.int32)
+        for i in range(self._scene.ngeom):
+            g = self._scene.geoms[i]
+            if g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                geom_of_segid[g.segid] = g.objid
+        seg = np.where(seg_id >= 0, geom_of_segid[np.clip(seg_id, 0, self._scene.ngeom)], -1)
+        return np.flipud(seg).astype(np.int32).copy()
+
+    def close(self) -> None:
+        if self._con is not None:
+            self._gl.make_current()
+            self._con.free()
+            self._con = None
+            self._gl.free()
+
+    def __enter__(self) -> OffscreenRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

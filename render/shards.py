@@ -1,0 +1,212 @@
+"""Shard files: many samples in one standard ZIP archive, written atomically, read at random.
+
+Layout of ``shards/NNNNN.zip`` (format version ``FORMAT``):
+
+- ``samples/<g>.bin`` (deflated): sample ``g``'s images as concatenated little-endian bytes:
+  the object mask ``packbits(bool (S, S))``; for the M mask pixels in row-major order, depth
+  ``uint16 (M,)`` in units of the manifest's ``depth_resolution_m`` and normals ``int8 (M, 3)``
+  (unit normal x 127); then the visible surface points ``packbits(bool (N,))``.
+- ``meta.npz``: the small per-sample arrays, stacked over the shard (:data:`META_FIELDS`).
+- ``shard.json``: shard index, first sample and count, format version, config hash.
+
+ZIP stores a CRC-32 per member, so a damaged file is detected on read. A writer fills
+``NNNNN.zip.tmp-<pid>`` and renames it into place after an fsync: a shard file that exists is
+complete.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from render.synth import RenderedSample
+
+FORMAT = 1
+
+# name -> (dtype, per-sample shape)
+META_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "sample_index": ("int64", ()),
+    "object_index": ("int32", ()),
+    "pose_index": ("int32", ()),
+    "scale_index": ("int32", ()),
+    "T_cam_obj": ("float64", (4, 4)),
+    "scale": ("float64", (3,)),
+    "vdnoc_center": ("float64", (3,)),
+    "vdnoc_extent": ("float64", (3,)),
+    "crop_box": ("float64", (4,)),
+    "K_crop": ("float64", (3, 3)),
+    "view": ("float64", (6,)),  # azimuth, elevation, roll (rad), distance (m), pixel u, v
+    "visible_count": ("int32", ()),
+}
+
+
+class ShardError(RuntimeError):
+    """A shard file that cannot be read; the message names it and how to regenerate it."""
+
+
+def shard_name(index: int) -> str:
+    return f"{index:05d}.zip"
+
+
+def member_name(sample_index: int) -> str:
+    return f"samples/{sample_index:09d}.bin"
+
+
+@dataclass(frozen=True)
+class EncodedImages:
+    """Quantised images of one sample, as stored."""
+
+    depth_q: np.ndarray  # (S, S) uint16, 0 off the object
+    normals_q: np.ndarray  # (S, S, 3) int8, 0 off the object
+    visible_bits: np.ndarray  # (ceil(N / 8),) uint8
+
+
+def encode_images(sample: RenderedSample, depth_resolution_m: float) -> bytes:
+    """Mask bits, then depth and normals of the mask's pixels only, then the visible bits."""
+    crop = sample.crop
+    mask = crop.mask
+    depth_q = np.round(crop.depth[mask] / depth_resolution_m).astype("<u2")
+    normals_q = np.round(crop.normals[mask] * 127.0).astype(np.int8)
+    return b"".join(
+        (
+            np.packbits(mask).tobytes(),
+            depth_q.tobytes(),
+            normals_q.tobytes(),
+            np.packbits(sample.visible).tobytes(),
+        )
+    )
+
+
+def decode_images(blob: bytes, size: int) -> EncodedImages:
+    n_mask = (size * size + 7) // 8
+    mask = np.unpackbits(np.frombuffer(blob, np.uint8, n_mask), count=size * size).astype(bool)
+    mask = mask.reshape(size, size)
+    n = int(np.count_nonzero(mask))
+    depth_q = np.zeros((size, size), dtype=np.uint16)
+    depth_q[mask] = np.frombuffer(blob, "<u2", n, offset=n_mask)
+    normals_q = np.zeros((size, size, 3), dtype=np.int8)
+    normals_q[mask] = np.frombuffer(blob, np.int8, 3 * n, offset=n_mask + 2 * n).reshape(n, 3)
+    bits = np.frombuffer(blob, np.uint8, offset=n_mask + 5 * n)
+    return EncodedImages(depth_q, normals_q, bits)
+
+
+def sample_meta(sample: RenderedSample, g: int) -> dict[str, np.ndarray]:
+    v = sample.view
+    return {
+        "sample_index": np.int64(g),
+        "object_index": np.int32(sample.index.object_index),
+        "pose_index": np.int32(sample.index.pose_index),
+        "scale_index": np.int32(sample.index.scale_index),
+        "T_cam_obj": sample.T_cam_obj,
+        "scale": sample.scale,
+        "vdnoc_center": sample.crop.vdnoc_center,
+        "vdnoc_extent": sample.crop.vdnoc_extent,
+        "crop_box": sample.crop.window.box,
+        "K_crop": sample.crop.K_crop,
+        "view": np.array([v.azimuth, v.elevation, v.roll, v.distance, *v.pixel]),
+        "visible_count": np.int32(sample.visible.sum()),
+    }
+
+
+class ShardWriter:
+    """Collects samples of one shard and publishes the file atomically on :meth:`commit`."""
+
+    def __init__(self, path: Path, info: dict, compress_level: int) -> None:
+        self.path = Path(path)
+        self.info = dict(info)
+        self.level = compress_level
+        self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self.tmp.parent.mkdir(parents=True, exist_ok=True)
+        self._zip = zipfile.ZipFile(self.tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=self.level)
+        self._meta: dict[str, list[np.ndarray]] = {k: [] for k in META_FIELDS}
+
+    def add(self, g: int, blob: bytes, meta: dict[str, np.ndarray]) -> None:
+        self._zip.writestr(member_name(g), blob)
+        for key in META_FIELDS:
+            self._meta[key].append(meta[key])
+
+    def commit(self) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v, dtype=META_FIELDS[k][0]) for k, v in self._meta.items()})
+        self._zip.writestr("meta.npz", buf.getvalue())
+        info = {**self.info, "format": FORMAT, "count": len(self._meta["sample_index"])}
+        self._zip.writestr("shard.json", json.dumps(info, sort_keys=True))
+        self._zip.close()
+        with open(self.tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        self._zip.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+def _regenerate_hint(path: Path) -> str:
+    return (
+        f"delete {path} and rerun the same `python -m render.generate ...` command on this "
+        "dataset directory: complete shards are kept, this one is regenerated"
+    )
+
+
+class ShardReader:
+    """Random access to one shard. Opens lazily and again after a fork (per process)."""
+
+    def __init__(self, path: Path, size: int) -> None:
+        self.path = Path(path)
+        self.size = size
+        self._pid: int | None = None
+        self._zip: zipfile.ZipFile | None = None
+        self.meta: dict[str, np.ndarray] = {}
+        self.info: dict = {}
+
+    def _open(self) -> zipfile.ZipFile:
+        if self._zip is None or self._pid != os.getpid():
+            if not self.path.is_file():
+                raise ShardError(f"shard {self.path} is missing: {_regenerate_hint(self.path)}")
+            try:
+                zf = zipfile.ZipFile(self.path, "r")
+                self.info = json.loads(zf.read("shard.json"))
+                with np.load(io.BytesIO(zf.read("meta.npz"))) as meta:
+                    self.meta = {k: meta[k] for k in meta.files}
+            except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError, zlib.error) as err:
+                raise ShardError(
+                    f"shard {self.path} is corrupt or truncated ({type(err).__name__}: {err}): "
+                    f"{_regenerate_hint(self.path)}"
+                ) from err
+            self._zip, self._pid = zf, os.getpid()
+        return self._zip
+
+    def __len__(self) -> int:
+        self._open()
+        return int(self.info["count"])
+
+    def local_meta(self, local: int) -> dict[str, np.ndarray]:
+        self._open()
+        return {k: v[local] for k, v in self.meta.items()}
+
+    def images(self, g: int) -> EncodedImages:
+        zf = self._open()
+        try:
+            blob = zf.read(member_name(g))
+        except (zipfile.BadZipFile, KeyError, OSError, EOFError, zlib.error) as err:
+            raise ShardError(
+                f"shard {self.path}: sample {g} is unreadable ({type(err).__name__}: {err}): "
+                f"{_regenerate_hint(self.path)}"
+            ) from err
+        return decode_images(blob, self.size)
+
+    def verify(self) -> None:
+        """Read every member and check its CRC (``zipfile.testzip``)."""
+        bad = self._open().testzip()
+        if bad is not None:
+            raise ShardError(
+                f"shard {self.path}: member {bad} fails its CRC check: "
+                f"{_regenerate_hint(self.path)}"
+            )

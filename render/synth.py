@@ -1,0 +1,188 @@
+"""One synthetic sample: pose -> crop window -> MuJoCo depth -> normals, VD-NOC, visibility.
+
+Sample ``g`` of a dataset is a pure function of (config, g): object ``g // (P * F)``, pose
+``(g // F) % P`` and scale ``g % F`` for ``P`` poses per object and ``F`` scales per pose; the
+random draws come from ``default_rng([seed, object, pose])``, so any subset of samples (a shard,
+a single view) is reproduced exactly anywhere.
+
+The crop follows the paper and :mod:`render.preprocess`: centred on the projection of the mask's
+3D centroid, 30 cm wide there. The centroid is predicted from the object's front-facing surface
+points weighted by their image footprint, the window rendered directly at S x S, and the centroid
+then measured on the rendered mask; if the measured window differs from the predicted one by more
+than ``RECROP_TOLERANCE_PX`` crop pixels the crop is rendered again around the measured centroid
+(counted in ``stats['recrops']``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import ml_collections
+import numpy as np
+
+from render import kernels
+from render.camera import Intrinsics, crop_window
+from render.poses import PoseSampler, ViewParams, pose_from_view
+from render.preprocess import Crop, finish_crop, intrinsic_params, mask_centroid
+from render.view_scene import ObjectViewRenderer
+
+if TYPE_CHECKING:
+    from render.objects import ObjectModel
+
+RECROP_TOLERANCE_PX = 1.0
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    object_index: int
+    pose_index: int
+    scale_index: int
+
+
+def sample_index(g: int, poses_per_object: int, scales_per_pose: int) -> SampleIndex:
+    per_object = poses_per_object * scales_per_pose
+    return SampleIndex(
+        g // per_object, (g // scales_per_pose) % poses_per_object, g % scales_per_pose
+    )
+
+
+def num_samples(config: ml_collections.ConfigDict, num_objects: int) -> int:
+    return num_objects * config.poses_per_object * config.scales_per_pose
+
+
+@dataclass(frozen=True)
+class RenderedSample:
+    """A sample before encoding. ``crop`` holds depth, mask, normals, VD-NOC (S x S)."""
+
+    index: SampleIndex
+    view: ViewParams
+    T_cam_obj: np.ndarray  # (4, 4)
+    scale: np.ndarray  # (3,)
+    crop: Crop
+    visible: np.ndarray  # (N,) bool over the object's surface points
+
+
+def posed_surface(obj: ObjectModel, T_cam_obj: np.ndarray, scale: np.ndarray):
+    """Camera-frame surface points (N, 3) and unit normals (N, 3) of the scaled, posed object."""
+    return kernels.posed_surface(
+        obj.surface_points.astype(np.float64),
+        obj.surface_normals.astype(np.float64),
+        np.ascontiguousarray(T_cam_obj[:3, :3]),
+        np.ascontiguousarray(T_cam_obj[:3, 3]),
+        np.asarray(scale, dtype=np.float64),
+    )
+
+
+def visible_points(points: np.ndarray, normals: np.ndarray, crop: Crop, tolerance_m: float):
+    """(N,) bool: surface points that face the camera and lie on the crop's rendered surface."""
+    return kernels.visible_points(
+        points, normals, crop.depth, *intrinsic_params(crop.K_crop), tolerance_m
+    )
+
+
+class SampleRenderer:
+    """Renders samples of one dataset config. One per process (owns a GL context)."""
+
+    def __init__(self, config: ml_collections.ConfigDict, objects: Sequence[ObjectModel]) -> None:
+        self.config = config
+        self.objects = list(objects)
+        self.camera = Intrinsics(**config.camera)
+        self.K = self.camera.K
+        self.sampler = PoseSampler(
+            camera=self.camera,
+            view_angles_deg=tuple(config.view_angles_deg),
+            distance_m=tuple(config.distance_m),
+            scale_range=tuple(config.scale_range),
+            scales_per_pose=config.scales_per_pose,
+            image_margin=config.image_margin,
+        )
+        self._views: ObjectViewRenderer | None = None
+        self._view_objects: tuple[int, ...] = ()
+        self.stats: dict[str, float] = defaultdict(float)  # seconds per stage, counts
+        self._pose_cache: dict[tuple[int, int], tuple[ViewParams, np.ndarray, np.ndarray]] = {}
+
+    def use_objects(self, indices: Sequence[int]) -> None:
+        """Load just these objects into the renderer (hidden ones still cost time a frame)."""
+        indices = tuple(sorted(set(int(k) for k in indices)))
+        if indices == self._view_objects and self._views is not None:
+            return
+        if self._views is not None:
+            self._views.close()
+        self._views = ObjectViewRenderer([self.objects[k] for k in indices], self.config.crop_size)
+        self._view_objects = indices
+
+    def objects_of(self, samples: range) -> list[int]:
+        """Object indices shown by a contiguous range of samples."""
+        per_object = self.config.poses_per_object * self.config.scales_per_pose
+        return list(range(samples.start // per_object, (samples.stop - 1) // per_object + 1))
+
+    def pose(self, object_index: int, pose_index: int):
+        """View parameters, ``T_cam_obj`` (4, 4) and scales (F, 3) of one (object, pose)."""
+        key = (object_index, pose_index)
+        if key not in self._pose_cache:
+            self._pose_cache.clear()  # samples come in pose order: one entry is enough
+            rng = np.random.default_rng([self.config.seed, object_index, pose_index])
+            cylindrical = self.objects[object_index].symmetry == "cylindrical"
+            view = self.sampler.view(rng, cylindrical)
+            scales = self.sampler.scales(rng, cylindrical)
+            self._pose_cache[key] = (view, pose_from_view(view, self.K), scales)
+        return self._pose_cache[key]
+
+    def _tick(self, stage: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.stats[f"{stage}_s"] += t1 - t0
+        return t1
+
+    def _render_crop(self, object_index: int, T: np.ndarray, scale: np.ndarray, center):
+        cfg = self.config
+        window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
+        if object_index not in self._view_objects:
+            self.use_objects([object_index])
+        assert self._views is not None
+        local = self._view_objects.index(object_index)
+        t = time.perf_counter()
+        depth = self._views.depth(local, T, scale, window.K_crop(self.K))
+        t = self._tick("render", t)
+        # Quantise now, so everything derived here matches what a reader derives from storage.
+        step = cfg.depth_resolution_m
+        depth = (np.round(depth / step) * step).astype(np.float32)
+        return window, depth, t
+
+    def render(self, g: int) -> RenderedSample:
+        cfg = self.config
+        index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
+        obj = self.objects[index.object_index]
+        t = time.perf_counter()
+        view, T, scales = self.pose(index.object_index, index.pose_index)
+        scale = scales[index.scale_index]
+        points, normals = posed_surface(obj, T, scale)
+        center = kernels.footprint_centroid(points, normals)
+        t = self._tick("pose", t)
+        window, depth, t = self._render_crop(index.object_index, T, scale, center)
+        mask = depth > 0
+        if mask.any() and not (
+            mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+        ):
+            measured = mask_centroid(depth, mask, window.K_crop(self.K))
+            again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
+            shift = np.abs(again.box - window.box).max() * cfg.crop_size / window.w
+            if shift > RECROP_TOLERANCE_PX:
+                self.stats["recrops"] += 1
+                window, depth, t = self._render_crop(index.object_index, T, scale, measured)
+                mask = depth > 0
+        t = self._tick("measure", t)
+        crop = finish_crop(window, self.K, depth, mask)
+        t = self._tick("normals_vdnoc", t)
+        visible = visible_points(points, normals, crop, cfg.visibility_tolerance_m)
+        self._tick("visibility", t)
+        self.stats["samples"] += 1
+        return RenderedSample(index, view, T, scale, crop, visible)
+
+    def close(self) -> None:
+        if self._views is not None:
+            self._views.close()
+            self._views = None

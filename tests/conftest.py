@@ -1,0 +1,37 @@
+"""Shared fixtures. Rendering runs off-screen through EGL (Mesa's llvmpipe on a CPU machine)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")
+
+from pathlib import Path
+
+import pytest
+
+from dgcmjax.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "configs" / "data" / "smoke.py"
+
+
+def tiny_data_config(**overrides):
+    """The smoke data config shrunk to a few dozen samples (3 objects x 2 poses x 5 scales)."""
+    items = {
+        "objects": "can,mug,box",
+        "instances_per_class": 1,
+        "poses_per_object": 2,
+        "samples_per_shard": 10,
+        **overrides,
+    }
+    return load_config(SMOKE, [f"--config.{k}={v}" for k, v in items.items()])
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """A generated tiny dataset directory (read-only for tests: copy it to modify)."""
+    from render.generate import generate
+
+    out = tmp_path_factory.mktemp("tiny") / "data"
+    generate(tiny_data_config(), out, workers=1, show_progress=False)
+    return out
