@@ -1,0 +1,978 @@
+"""Procedural YCB-like object meshes, one builder per class.
+
+Every object is a pure function of (class name, instance, seed): shape parameters are drawn from
+`np.random.default_rng([seed, instance, crc32(class name)])` within ranges that give YCB-like sizes
+(largest dimension about 4-25 cm at scale 1). Meshes are built in a build frame (metres, z up,
+standing objects on z = 0) with vertices about `MESH_SPACING_FACTOR * point_spacing` apart
+everywhere, and then moved to the canonical frame (origin at the bounding-box centre); the build
+parameters, the offset to the canonical frame and the spacings are kept in `ObjectModel.params`.
+
+Geometry helpers (one each, shared by the classes):
+- `revolve`: a body of revolution from an (r, z) profile (can, cup, bowl, bottle, jar, tape, mug
+  and pitcher bodies, handles as tori, the clamp's pivot), with ring sizes that follow the radius
+  so that vertex density is uniform.
+- `extrude`: a prism from a shapely polygon with evenly triangulated caps (box, clamp).
+- `vessel_profiles`: the wall and cavity profiles of an open vessel from its outer profile.
+- `blob`: a star-shaped bumpy ellipsoid (fruit).
+Unions and differences are exact (manifold3d through trimesh), so composite objects are single
+watertight solids.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import pairwise
+from typing import Any
+
+import numpy as np
+import shapely
+import trimesh
+from scipy.spatial import Delaunay
+from shapely import affinity
+from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry.polygon import orient
+
+from render.objects.grasps import procedural_grasps
+from render.objects.model import ObjectModel, ObjectSpecError
+from render.objects.surface import sample_surface_even, to_canonical
+
+Params = dict[str, Any]
+
+_CORNER_DEGREES = 25.0  # profile vertices turning more than this are kept exactly when resampling
+_AXIS_TOLERANCE = 1e-9  # profile points with r below this lie on the axis of revolution
+_MIN_RING = 6  # fewest vertices on a ring of a body of revolution
+MESH_SPACING_FACTOR = 0.7  # mesh vertex spacing / surface point spacing
+_TOP_GRASPABLE = 0.12  # metres: boxes keep one horizontal side at most this, for a top grasp
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def resample_polyline(points: np.ndarray, spacing: float, closed: bool = False) -> np.ndarray:
+    """Resample a 2D polyline so that consecutive points are at most `spacing` apart.
+
+    Vertices where the polyline turns by more than `_CORNER_DEGREES` (and the end points of an
+    open polyline) are kept exactly; each smooth piece between them is resampled uniformly by
+    arc length, so densely sampled curves come out `spacing` apart too.
+
+    Args:
+        points: (M, 2) vertices; for `closed`, the last one is not a repeat of the first.
+        spacing: largest distance between consecutive output points (metres).
+        closed: whether the polyline is a closed loop.
+
+    Returns:
+        (K, 2) float64 points (for `closed`, without repeating the first at the end).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    keep = np.ones(len(pts), dtype=bool)
+    keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-12
+    pts = pts[keep]
+    if closed and np.linalg.norm(pts[-1] - pts[0]) <= 1e-12:
+        pts = pts[:-1]
+    loop = np.vstack([pts, pts[:1]]) if closed else pts
+    incoming = loop[1:-1] - loop[:-2]
+    outgoing = loop[2:] - loop[1:-1]
+    if closed:
+        incoming = np.vstack([loop[-1] - loop[-2], incoming])
+        outgoing = np.vstack([loop[1] - loop[0], outgoing])
+    cos_turn = np.einsum("ij,ij->i", incoming, outgoing) / (
+        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1)
+    )
+    turn_corner = cos_turn < np.cos(np.radians(_CORNER_DEGREES))
+    if closed:
+        corners = np.flatnonzero(turn_corner)
+        if len(corners) == 0:
+            corners = np.array([0])
+        loop = np.vstack([np.roll(pts, -corners[0], axis=0), pts[corners[0]]])
+        corners = np.append(corners - corners[0], len(pts))
+    else:
+        corners = np.concatenate([[0], np.flatnonzero(turn_corner) + 1, [len(pts) - 1]])
+    pieces = []
+    for start, stop in pairwise(corners):
+        piece = loop[start : stop + 1]
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(piece, axis=0), axis=1))])
+        count = max(1, int(np.ceil(arc[-1] / spacing - 1e-9)))
+        at = np.linspace(0.0, arc[-1], count + 1)[:-1]
+        pieces.append(
+            np.column_stack([np.interp(at, arc, piece[:, 0]), np.interp(at, arc, piece[:, 1])])
+        )
+    if not closed:
+        pieces.append(pts[-1:])
+    return np.vstack(pieces)
+
+
+def _stitch_rings(
+    a: np.ndarray, a_angles: np.ndarray, b: np.ndarray, b_angles: np.ndarray
+) -> np.ndarray:
+    """Triangles joining ring `a` to the next ring `b` of a body of revolution.
+
+    Args:
+        a, b: vertex indices of the rings (length 1 for a point on the axis).
+        a_angles, b_angles: increasing angles of those vertices in [0, 2 pi).
+
+    Returns:
+        (len(a) + len(b), 3) faces (fewer for a point), wound outward for a profile traversed
+        with the solid on its left (counter-clockwise in the (r, z) half plane).
+    """
+    if len(a) == 1:
+        return np.column_stack([np.full(len(b), a[0]), np.roll(b, -1), b])
+    if len(b) == 1:
+        return np.column_stack([a, np.roll(a, -1), np.full(len(a), b[0])])
+    two_pi = 2.0 * np.pi
+    events = np.concatenate(
+        [
+            np.append(a_angles[1:], a_angles[0] + two_pi),
+            np.append(b_angles[1:], b_angles[0] + two_pi),
+        ]
+    )
+    is_a = np.concatenate([np.ones(len(a), dtype=bool), np.zeros(len(b), dtype=bool)])
+    is_a = is_a[np.argsort(events, kind="stable")]
+    i = np.cumsum(is_a) - is_a
+    k = np.cumsum(~is_a) - ~is_a
+    na, nb = len(a), len(b)
+    advance_a = np.column_stack([a[i % na], a[(i + 1) % na], b[k % nb]])
+    advance_b = np.column_stack([a[i % na], b[(k + 1) % nb], b[k % nb]])
+    return np.where(is_a[:, None], advance_a, advance_b)
+
+
+def revolve(profile: np.ndarray, spacing: float, closed: bool = False) -> trimesh.Trimesh:
+    """A body of revolution about z from an (r, z) profile, with vertices about `spacing` apart.
+
+    Args:
+        profile: (M, 2) (r, z) points in metres traversed with the solid on the left (counter-
+            clockwise). An open profile starts and ends on the axis (r = 0) and nowhere else
+            touches it; a closed one (a loop, e.g. a torus section) stays off the axis.
+        spacing: target vertex spacing, both along the profile and around each ring.
+        closed: whether the profile is a closed loop (the solid then has genus 1).
+
+    Returns:
+        watertight mesh with outward winding.
+    """
+    prof = resample_polyline(profile, spacing, closed=closed)
+    radius = prof[:, 0]
+    if closed:
+        if np.any(radius <= _AXIS_TOLERANCE):
+            raise ValueError("a closed revolve profile must stay off the axis")
+    else:
+        if radius[0] > _AXIS_TOLERANCE or radius[-1] > _AXIS_TOLERANCE:
+            raise ValueError("an open revolve profile must start and end on the axis")
+        if np.any(radius[1:-1] <= _AXIS_TOLERANCE):
+            raise ValueError("an open revolve profile may touch the axis only at its ends")
+        radius = radius.copy()
+        radius[[0, -1]] = 0.0
+    counts = np.where(
+        radius <= _AXIS_TOLERANCE,
+        1,
+        np.maximum(_MIN_RING, np.ceil(2.0 * np.pi * radius / spacing).astype(int)),
+    )
+    vertices, rings, angles = [], [], []
+    start = 0
+    for j, (r, z, n) in enumerate(zip(radius, prof[:, 1], counts, strict=True)):
+        theta = 2.0 * np.pi * (np.arange(n) + 0.5 * (j % 2)) / n
+        vertices.append(np.column_stack([r * np.cos(theta), r * np.sin(theta), np.full(n, z)]))
+        rings.append(np.arange(start, start + n))
+        angles.append(theta)
+        start += n
+    pairs = list(pairwise(range(len(rings))))
+    if closed:
+        pairs.append((len(rings) - 1, 0))
+    faces = np.vstack([_stitch_rings(rings[p], angles[p], rings[q], angles[q]) for p, q in pairs])
+    return trimesh.Trimesh(vertices=np.vstack(vertices), faces=faces, process=True)
+
+
+def _lattice_in(polygon: Polygon, spacing: float, clearance: float) -> np.ndarray:
+    """(K, 2) points of a triangular lattice of pitch `spacing` at least `clearance` inside."""
+    x0, y0, x1, y1 = polygon.bounds
+    row_height = spacing * np.sqrt(3.0) / 2.0
+    ys = np.arange(y0, y1 + row_height, row_height)
+    xs = np.arange(x0, x1 + spacing, spacing)
+    grid_x = xs[None, :] + 0.5 * spacing * (np.arange(len(ys)) % 2)[:, None]
+    grid = np.column_stack([grid_x.ravel(), np.repeat(ys, len(xs))])
+    inner = polygon.buffer(-clearance)
+    if inner.is_empty:
+        return np.zeros((0, 2))
+    return grid[shapely.contains_xy(inner, grid[:, 0], grid[:, 1])]
+
+
+def _cap_triangulation(rings: list[np.ndarray], spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Counter-clockwise triangles covering the polygon bounded by `rings`, whose boundary edges
+    are exactly the ring segments.
+
+    Delaunay triangulation of the ring points and an interior lattice keeps vertex density
+    uniform. Where Delaunay misses a boundary segment (acute notches), falls back to the exact
+    polygon triangulation of the ring points alone (manifold3d), whose long edges the caller
+    later bisects.
+
+    Args:
+        rings: resampled boundary rings, (Ki, 2) each: the exterior counter-clockwise first, then
+            holes clockwise.
+        spacing: lattice pitch in metres.
+
+    Returns:
+        ((P, 2) points: the ring points in order, then any lattice points; (F, 3) triangles).
+    """
+    polygon = Polygon(rings[0], rings[1:])
+    boundary = np.vstack(rings)
+    starts = np.cumsum([0] + [len(ring) for ring in rings])
+    segments = np.vstack(
+        [
+            np.column_stack([np.arange(lo, hi), np.roll(np.arange(lo, hi), -1)])
+            for lo, hi in pairwise(starts)
+        ]
+    )
+    lattice = _lattice_in(polygon, spacing, clearance=0.6 * spacing)
+    points = np.vstack([boundary, lattice])
+    triangles = Delaunay(points).simplices
+    centroids = points[triangles].mean(axis=1)
+    triangles = triangles[shapely.contains_xy(polygon, centroids[:, 0], centroids[:, 1])]
+    if not _covers_exactly(points, triangles, segments, polygon.area):
+        vertices, triangles = trimesh.creation.triangulate_polygon(polygon, engine="manifold")
+        lookup = {tuple(p): i for i, p in enumerate(np.round(boundary, 12))}
+        mapping = np.array([lookup[tuple(p)] for p in np.round(vertices, 12)])
+        points, triangles = boundary, mapping[triangles]
+    a, b, c = (points[triangles[:, i]] for i in range(3))
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    triangles[cross < 0] = triangles[cross < 0][:, ::-1]
+    return points, triangles
+
+
+def _covers_exactly(
+    points: np.ndarray, triangles: np.ndarray, segments: np.ndarray, area: float
+) -> bool:
+    """Whether `triangles` tile a region of `area` whose boundary edges are exactly `segments`."""
+    if len(triangles) == 0:
+        return False
+    edges = np.sort(
+        np.vstack([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1
+    )
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    border = {tuple(e) for e in unique[counts == 1]}
+    if np.any(counts > 2) or border != {tuple(e) for e in np.sort(segments, axis=1)}:
+        return False
+    a, b, c = (points[triangles[:, i]] for i in range(3))
+    tiled = 0.5 * np.abs(
+        (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    )
+    return bool(np.isclose(tiled.sum(), area, rtol=1e-6))
+
+
+def extrude(polygon: Polygon, height: float, spacing: float) -> trimesh.Trimesh:
+    """A prism from z = 0 to `height` over a shapely polygon, vertices about `spacing` apart.
+
+    Args:
+        polygon: cross-section in the xy plane (metres), holes allowed.
+        height: prism height in metres.
+        spacing: target vertex spacing on caps and walls.
+
+    Returns:
+        watertight mesh with outward winding.
+    """
+    polygon = orient(polygon, sign=1.0)
+    rings = [resample_polyline(np.asarray(polygon.exterior.coords)[:-1], spacing, closed=True)]
+    rings += [
+        resample_polyline(np.asarray(r.coords)[:-1], spacing, closed=True)
+        for r in polygon.interiors
+    ]
+    points, cap = _cap_triangulation(rings, spacing)
+    n_points, n_boundary = len(points), sum(len(r) for r in rings)
+    layers = max(1, int(np.ceil(height / spacing - 1e-9)))
+    heights = np.linspace(0.0, height, layers + 1)
+    vertices = [
+        np.column_stack([points, np.zeros(n_points)]),
+        np.column_stack([points, np.full(n_points, height)]),
+    ]
+    boundary = points[:n_boundary]
+    for z in heights[1:-1]:
+        vertices.append(np.column_stack([boundary, np.full(n_boundary, z)]))
+
+    def index(layer: int, i: np.ndarray) -> np.ndarray:
+        if layer == 0:
+            return i
+        if layer == layers:
+            return n_points + i
+        return 2 * n_points + (layer - 1) * n_boundary + i
+
+    faces = [cap[:, ::-1], cap + n_points]
+    start = 0
+    for ring in rings:
+        i = np.arange(start, start + len(ring))
+        j = np.roll(i, -1)
+        for layer in range(layers):
+            lo_i, lo_j, hi_i, hi_j = (
+                index(layer, i),
+                index(layer, j),
+                index(layer + 1, i),
+                index(layer + 1, j),
+            )
+            faces += [np.column_stack([lo_i, lo_j, hi_j]), np.column_stack([lo_i, hi_j, hi_i])]
+        start += len(ring)
+    return trimesh.Trimesh(vertices=np.vstack(vertices), faces=np.vstack(faces), process=True)
+
+
+def _profile_of(polygon: Polygon) -> np.ndarray:
+    """The open (r, z) profile of a half-plane polygon that touches the axis r = 0 along one
+    segment: counter-clockwise from its lowest axis point to its highest, the axis segment left
+    out. Input for `revolve`."""
+    ring = np.asarray(orient(polygon, sign=1.0).exterior.coords)[:-1]
+    on_axis = np.abs(ring[:, 0]) <= 1e-9
+    if on_axis.sum() < 2:
+        raise ValueError("the polygon does not touch the axis along a segment")
+    axis_index = np.flatnonzero(on_axis)
+    bottom = axis_index[np.argmin(ring[axis_index, 1])]
+    top = axis_index[np.argmax(ring[axis_index, 1])]
+    rolled = np.roll(ring, -bottom, axis=0)
+    profile = rolled[: (top - bottom) % len(ring) + 1].copy()
+    profile[[0, -1], 0] = 0.0
+    return profile
+
+
+def vessel_profiles(outer: np.ndarray, wall: float, bottom: float) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and cavity profiles of an open vessel (cup, bowl, mug, pitcher) with a flat rim.
+
+    Args:
+        outer: (M, 2) outer (r, z) profile from the axis at the bottom (r = 0) to the rim; the
+            rim is its last point (highest z).
+        wall: wall thickness in metres (inward offset of the outer surface).
+        bottom: bottom thickness in metres above the lowest axis point (at least `wall`).
+
+    Returns:
+        (wall profile: the solid vessel, open, for `revolve`;
+         cavity profile: the inside, continued above the rim, for subtracting from composites).
+    """
+    outer = np.asarray(outer, dtype=np.float64)
+    rim_r, rim_z = outer[-1]
+    above = rim_z + 0.05 + 0.5 * (rim_z - outer[:, 1].min())
+    extended = Polygon(np.vstack([outer, [(rim_r, above), (0.0, above)]]))
+    silhouette = shapely.union(extended, affinity.scale(extended, -1.0, 1.0, origin=(0.0, 0.0)))
+    floor = outer[0, 1] + max(bottom, wall)
+    half_plane = box(0.0, floor, 2.0 * rim_r + 1.0, above)
+    cavity = silhouette.buffer(-wall, quad_segs=8).intersection(half_plane)
+    solid = Polygon(np.vstack([outer, [(0.0, rim_z)]]))
+    return _profile_of(solid.difference(cavity)), _profile_of(cavity)
+
+
+def _torus_handle(
+    center_x: float,
+    center_z: float,
+    major_radius: float,
+    half_thickness: float,
+    half_width: float,
+    spacing: float,
+) -> trimesh.Trimesh:
+    """A ring in the xz plane around (center_x, 0, center_z): elliptic cross-section with
+    `half_thickness` in the ring's plane and `half_width` along y. Built by `revolve`."""
+    t = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+    section = np.column_stack([major_radius + half_thickness * np.cos(t), half_width * np.sin(t)])
+    ring = revolve(section, spacing, closed=True)
+    ring.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2.0, [1.0, 0.0, 0.0]))
+    ring.apply_translation([center_x, 0.0, center_z])
+    return ring
+
+
+def _cylinder(radius: float, z0: float, z1: float, spacing: float) -> trimesh.Trimesh:
+    """A closed cylinder about z from `z0` to `z1`, by `revolve`."""
+    return revolve(np.array([(0.0, z0), (radius, z0), (radius, z1), (0.0, z1)]), spacing)
+
+
+def _hull(points: np.ndarray, spacing: float) -> trimesh.Trimesh:
+    """Convex hull of `points` with edges bisected down to `spacing`."""
+    hull = trimesh.convex.convex_hull(np.asarray(points, dtype=np.float64))
+    vertices, faces = trimesh.remesh.subdivide_to_size(
+        hull.vertices, hull.faces, max_edge=spacing, max_iter=16
+    )
+    return trimesh.Trimesh(vertices=vertices, faces=faces, process=True)
+
+
+def _union(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    return trimesh.boolean.union(meshes, engine="manifold")
+
+
+def _difference(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    return trimesh.boolean.difference(meshes, engine="manifold")
+
+
+def _fibonacci_directions(count: int) -> np.ndarray:
+    """(count, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    rho = np.sqrt(1.0 - z**2)
+    return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z])
+
+
+def _blob_radius(directions: np.ndarray, params: Params) -> np.ndarray:
+    """Radius of the fruit surface along unit `directions`: ellipsoid times smooth bumps."""
+    a, b, c = params["semi_axes"]
+    ellipsoid = 1.0 / np.sqrt(
+        (directions[:, 0] / a) ** 2 + (directions[:, 1] / b) ** 2 + (directions[:, 2] / c) ** 2
+    )
+    bumps = np.zeros(len(directions))
+    for amplitude, frequency, phase, axis in zip(
+        params["bump_amplitudes"],
+        params["bump_frequencies"],
+        params["bump_phases"],
+        params["bump_axes"],
+        strict=True,
+    ):
+        bumps += amplitude * np.cos(frequency * directions @ np.asarray(axis) + phase)
+    return ellipsoid * (1.0 + bumps)
+
+
+def blob(params: Params, spacing: float) -> trimesh.Trimesh:
+    """A star-shaped closed surface r(direction) (see `_blob_radius`), vertices about `spacing`
+    apart: a Fibonacci sphere triangulated by its convex hull, then mapped radially."""
+    area_per_vertex = 0.5 * np.sqrt(3.0) * spacing**2
+    a, b, c = params["semi_axes"]
+    count = int(4.0 * np.pi * (a * b * c) ** (2.0 / 3.0) / area_per_vertex)
+    for _ in range(2):
+        sphere = trimesh.convex.convex_hull(_fibonacci_directions(max(count, 32)))
+        directions = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+        mesh = trimesh.Trimesh(
+            directions * _blob_radius(directions, params)[:, None], sphere.faces, process=True
+        )
+        count = int(mesh.area / area_per_vertex)
+    return mesh
+
+
+# --------------------------------------------------------------------------- classes
+
+
+def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    return float(rng.uniform(low, high))
+
+
+def _can_params(rng: np.random.Generator) -> Params:
+    rim = bool(rng.random() < 0.6)
+    return {
+        "radius": _uniform(rng, 0.028, 0.052),
+        "height": _uniform(rng, 0.045, 0.16),
+        "rim": rim,
+        "rim_width": _uniform(rng, 0.002, 0.0035) if rim else 0.0,
+        "rim_depth": _uniform(rng, 0.0015, 0.0025) if rim else 0.0,
+        "rim_chamfer": 0.0015 if rim else 0.0,
+    }
+
+
+def _can_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    r, h = p["radius"], p["height"]
+    if not p["rim"]:
+        return _cylinder(r, 0.0, h, spacing)
+    ri, d, c = r - p["rim_width"], p["rim_depth"], p["rim_chamfer"]
+    profile = [
+        (0, d),
+        (ri, d),
+        (ri, 0),
+        (r - c, 0),
+        (r, c),
+        (r, h - c),
+        (r - c, h),
+        (ri, h),
+        (ri, h - d),
+        (0, h - d),
+    ]
+    return revolve(np.array(profile, dtype=np.float64), spacing)
+
+
+def _tapered_outer(
+    bottom_radius: float, top_radius: float, height: float, chamfer: float
+) -> np.ndarray:
+    """Outer (r, z) profile of a straight tapered vessel with a chamfered foot edge."""
+    return np.array(
+        [(0.0, 0.0), (bottom_radius - chamfer, 0.0), (bottom_radius, chamfer), (top_radius, height)]
+    )
+
+
+def _cup_params(rng: np.random.Generator) -> Params:
+    top = _uniform(rng, 0.03, 0.05)
+    return {
+        "rim_radius": top,
+        "bottom_radius": top * _uniform(rng, 0.65, 0.9),
+        "height": _uniform(rng, 0.06, 0.12),
+        "wall_thickness": _uniform(rng, 0.003, 0.005),
+        "bottom_thickness": _uniform(rng, 0.005, 0.009),
+    }
+
+
+def _cup_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    outer = _tapered_outer(p["bottom_radius"], p["rim_radius"], p["height"], chamfer=0.002)
+    wall, _ = vessel_profiles(outer, p["wall_thickness"], p["bottom_thickness"])
+    return revolve(wall, spacing)
+
+
+def _bowl_outer(p: Params) -> np.ndarray:
+    """Outer profile of a bowl: optional foot ring, then a quarter ellipse up to the rim."""
+    big, base, h, foot = p["rim_radius"], p["base_radius"], p["height"], p["foot_height"]
+    theta = np.linspace(0.0, np.pi / 2.0, 48)
+    curve = np.column_stack(
+        [base + (big - base) * np.sin(theta), foot + (h - foot) * (1.0 - np.cos(theta))]
+    )
+    if foot > 0.0:
+        width = p["foot_width"]
+        start = [(0.0, foot), (base - width, foot), (base - width, 0.0), (base - 0.3 * foot, 0.0)]
+    else:
+        start = [(0.0, 0.0)]
+    return np.vstack([start, curve])
+
+
+def _bowl_params(rng: np.random.Generator) -> Params:
+    big = _uniform(rng, 0.06, 0.11)
+    foot = bool(rng.random() < 0.5)
+    return {
+        "rim_radius": big,
+        "height": _uniform(rng, 0.04, min(0.075, 0.7 * big)),
+        "base_radius": big * _uniform(rng, 0.35, 0.55),
+        "wall_thickness": _uniform(rng, 0.003, 0.006),
+        "bottom_thickness": _uniform(rng, 0.005, 0.008),
+        "foot_height": _uniform(rng, 0.004, 0.008) if foot else 0.0,
+        "foot_width": _uniform(rng, 0.003, 0.006) if foot else 0.0,
+    }
+
+
+def _bowl_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    wall, _ = vessel_profiles(_bowl_outer(p), p["wall_thickness"], p["bottom_thickness"])
+    return revolve(wall, spacing)
+
+
+def _bottle_params(rng: np.random.Generator) -> Params:
+    height = _uniform(rng, 0.15, 0.25)
+    neck = _uniform(rng, 0.011, 0.016)
+    cap_height = _uniform(rng, 0.015, 0.025)
+    neck_height = _uniform(rng, 0.01, 0.04)
+    shoulder = height * _uniform(rng, 0.1, 0.25)
+    return {
+        "height": height,
+        "body_radius": _uniform(rng, 0.025, 0.045),
+        "neck_radius": neck,
+        "cap_radius": neck + _uniform(rng, 0.001, 0.003),
+        "cap_height": cap_height,
+        "neck_height": neck_height,
+        "shoulder_height": shoulder,
+        "body_height": height - shoulder - neck_height - cap_height,
+    }
+
+
+def _bottle_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    rb, rn, rc, hb = p["body_radius"], p["neck_radius"], p["cap_radius"], p["body_height"]
+    neck_top = hb + p["shoulder_height"] + p["neck_height"]
+    u = np.linspace(0.0, 1.0, 32)[1:]
+    shoulder = np.column_stack(
+        [rn + (rb - rn) * 0.5 * (1.0 + np.cos(np.pi * u)), hb + p["shoulder_height"] * u]
+    )
+    top, bevel, chamfer = p["height"], 0.001, 0.003
+    profile = np.vstack(
+        [
+            [(0.0, 0.0), (rb - chamfer, 0.0), (rb, chamfer), (rb, hb)],
+            shoulder,
+            [(rn, neck_top), (rc, neck_top), (rc, top - bevel), (rc - bevel, top), (0.0, top)],
+        ]
+    )
+    return revolve(profile, spacing)
+
+
+def _jar_params(rng: np.random.Generator) -> Params:
+    radius = _uniform(rng, 0.03, 0.055)
+    return {
+        "radius": radius,
+        "body_height": _uniform(rng, 0.05, 0.12),
+        "neck_inset": _uniform(rng, 0.002, 0.006),
+        "neck_height": _uniform(rng, 0.004, 0.01),
+        "lid_radius": radius + _uniform(rng, 0.001, 0.004),
+        "lid_height": _uniform(rng, 0.012, 0.025),
+    }
+
+
+def _jar_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    r, hb, n, rl = p["radius"], p["body_height"], p["neck_inset"], p["lid_radius"]
+    lid_bottom = hb + p["neck_height"]
+    top, c = lid_bottom + p["lid_height"], 0.003
+    profile = [
+        (0.0, 0.0), (r - c, 0.0), (r, c), (r, hb - n), (r - n, hb), (r - n, lid_bottom),
+        (rl, lid_bottom), (rl, top - 0.002), (rl - 0.002, top), (0.0, top),
+    ]  # fmt: skip
+    return revolve(np.array(profile), spacing)
+
+
+def _tape_params(rng: np.random.Generator) -> Params:
+    inner = _uniform(rng, 0.018, 0.045)
+    outer = inner + _uniform(rng, 0.008, 0.025)
+    width = _uniform(rng, 0.012, 0.05)
+    return {
+        "inner_radius": inner,
+        "outer_radius": outer,
+        "width": width,
+        "rim_radius": outer,  # the roll's ring plays the rim for top pinch grasps
+        "wall_thickness": outer - inner,
+        "rim_height": width,
+    }
+
+
+def _tape_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    ri, ro, w = p["inner_radius"], p["outer_radius"], p["width"]
+    return revolve(np.array([(ri, 0.0), (ro, 0.0), (ro, w), (ri, w)]), spacing, closed=True)
+
+
+def _fruit_params(rng: np.random.Generator) -> Params:
+    a = _uniform(rng, 0.022, 0.045)
+    count = 4
+    axes = rng.normal(size=(count, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    weights = rng.dirichlet(np.ones(count))
+    return {
+        "semi_axes": [a, a * _uniform(rng, 0.85, 1.1), min(0.06, a * _uniform(rng, 0.8, 1.3))],
+        "bump_amplitudes": (weights * _uniform(rng, 0.02, 0.06)).tolist(),
+        "bump_frequencies": rng.uniform(1.5, 3.5, count).tolist(),
+        "bump_phases": rng.uniform(0.0, 2.0 * np.pi, count).tolist(),
+        "bump_axes": axes.tolist(),
+    }
+
+
+def _fruit_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    return blob(p, spacing)
+
+
+def _box_params(rng: np.random.Generator) -> Params:
+    small = _uniform(rng, 0.025, 0.08)
+    middle = _uniform(rng, max(small, 0.05), 0.16)
+    large = _uniform(rng, max(middle, 0.08), 0.22)
+    dims = np.array([small, middle, large])[rng.permutation(3)]
+    if min(dims[0], dims[1]) > _TOP_GRASPABLE:  # lying flat and too wide: stand it up instead
+        lower = int(np.argmin(dims[:2]))
+        dims[lower], dims[2] = dims[2], dims[lower]
+    return {"size_x": float(dims[0]), "size_y": float(dims[1]), "size_z": float(dims[2])}
+
+
+def _box_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    sx, sy = p["size_x"], p["size_y"]
+    return extrude(box(-sx / 2.0, -sy / 2.0, sx / 2.0, sy / 2.0), p["size_z"], spacing)
+
+
+def _clamp_params(rng: np.random.Generator) -> Params:
+    length = _uniform(rng, 0.10, 0.20)
+    jaw = length * _uniform(rng, 0.3, 0.4)
+    thickness = _uniform(rng, 0.012, 0.022)
+    return {
+        "length": length,
+        "jaw_length": jaw,
+        "handle_length": length - jaw,
+        "arm_width": _uniform(rng, 0.012, 0.018),
+        "grip_width": _uniform(rng, 0.018, 0.026),
+        "handle_spread": _uniform(rng, 0.02, 0.04),
+        "jaw_offset": _uniform(rng, 0.002, 0.006),
+        "jaw_pad_radius": _uniform(rng, 0.008, 0.012),
+        "thickness": thickness,
+        "pivot_radius": _uniform(rng, 0.009, 0.014),
+        "pivot_height": thickness + _uniform(rng, 0.006, 0.012),
+    }
+
+
+def clamp_outline(p: Params) -> Polygon:
+    """The clamp's 2D outline in the xy plane (metres): two crossing arms, pivot at the origin,
+    jaws towards -x, handles (with wider grips) towards +x, concave corners rounded."""
+    jaw, handle, spread, offset = (
+        p["jaw_length"],
+        p["handle_length"],
+        p["handle_spread"],
+        p["jaw_offset"],
+    )
+    parts = []
+    for side in (1.0, -1.0):
+        arm = LineString(
+            [
+                (-jaw, -side * offset),
+                (0.0, 0.0),
+                (0.35 * handle, 0.5 * side * spread),
+                (handle, side * spread),
+            ]
+        )
+        grip = LineString([(0.35 * handle, 0.5 * side * spread), (handle, side * spread)])
+        parts += [arm.buffer(p["arm_width"] / 2.0), grip.buffer(p["grip_width"] / 2.0)]
+    parts.append(Point(-jaw, 0.0).buffer(p["jaw_pad_radius"]))
+    outline = shapely.union_all(parts)
+    rounding = 0.5 * min(p["arm_width"], 0.01)
+    outline = outline.buffer(rounding).buffer(-rounding)
+    if not isinstance(outline, Polygon):
+        raise RuntimeError("the clamp outline is not a single polygon")
+    return Polygon(outline.exterior)
+
+
+def _clamp_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    arms = extrude(clamp_outline(p), p["thickness"], spacing)
+    lift = 0.5 * (p["pivot_height"] - p["thickness"])
+    pivot = _cylinder(p["pivot_radius"], -lift, p["thickness"] + lift, spacing)
+    return _union([arms, pivot])
+
+
+def _handle_params(
+    rng: np.random.Generator,
+    wall_x: Callable[[float], float],
+    height: float,
+    floor: float,
+    center_fraction: tuple[float, float],
+    major: tuple[float, float],
+    half_thickness: tuple[float, float],
+    half_width: tuple[float, float],
+    gap: tuple[float, float],
+) -> Params:
+    """Handle ring parameters: a ring in the xz plane on +x whose inner side stands `gap` off the
+    wall (outer radius `wall_x(z)`) at its centre height, fitted between `floor` and the rim."""
+    thick = _uniform(rng, *half_thickness)
+    center_z = height * _uniform(rng, *center_fraction)
+    upper = min(major[1], height - center_z - thick - 0.008, center_z - thick - floor - 0.005)
+    radius = _uniform(rng, min(major[0], upper), upper)
+    clearance = _uniform(rng, *gap)
+    return {
+        "handle_center_x": wall_x(center_z) + clearance - radius + thick,
+        "handle_center_z": center_z,
+        "handle_major_radius": radius,
+        "handle_half_thickness": thick,
+        "handle_half_width": _uniform(rng, *half_width),
+        "handle_gap": clearance,
+    }
+
+
+def _mug_params(rng: np.random.Generator) -> Params:
+    top = _uniform(rng, 0.036, 0.046)
+    bottom = top * _uniform(rng, 0.88, 1.0)
+    height = _uniform(rng, 0.08, 0.11)
+    params = {
+        "rim_radius": top,
+        "bottom_radius": bottom,
+        "height": height,
+        "wall_thickness": _uniform(rng, 0.003, 0.005),
+        "bottom_thickness": _uniform(rng, 0.006, 0.009),
+    }
+    params.update(
+        _handle_params(
+            rng,
+            lambda z: bottom + (top - bottom) * z / height,
+            height,
+            params["bottom_thickness"],
+            center_fraction=(0.47, 0.53),
+            major=(0.018, 0.03),
+            half_thickness=(0.004, 0.0055),
+            half_width=(0.005, 0.008),
+            gap=(0.015, 0.02),
+        )
+    )
+    return params
+
+
+def _handle_ring(p: Params, spacing: float) -> trimesh.Trimesh:
+    return _torus_handle(
+        p["handle_center_x"],
+        p["handle_center_z"],
+        p["handle_major_radius"],
+        p["handle_half_thickness"],
+        p["handle_half_width"],
+        spacing,
+    )
+
+
+def _vessel_with_handle(
+    p: Params,
+    outer: np.ndarray,
+    extras: list[trimesh.Trimesh],
+    cuts: list[trimesh.Trimesh],
+    spacing: float,
+) -> trimesh.Trimesh:
+    """(outer solid + handle + extras) minus cavity minus cuts: one watertight solid."""
+    _, cavity = vessel_profiles(outer, p["wall_thickness"], p["bottom_thickness"])
+    solid = revolve(np.vstack([outer, [(0.0, outer[-1, 1])]]), spacing)
+    body = _union([solid, _handle_ring(p, spacing), *extras])
+    return _difference([body, revolve(cavity, spacing), *cuts])
+
+
+def _mug_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    outer = _tapered_outer(p["bottom_radius"], p["rim_radius"], p["height"], chamfer=0.002)
+    return _vessel_with_handle(p, outer, [], [], spacing)
+
+
+def _pitcher_wall(p: Params, z: np.ndarray | float) -> np.ndarray | float:
+    """Outer radius of the pitcher body at height z (metres): taper plus a bulge."""
+    u = np.asarray(z) / p["height"]
+    return (
+        p["bottom_radius"]
+        + (p["rim_radius"] - p["bottom_radius"]) * u
+        + p["bulge"] * np.sin(np.pi * u)
+    )
+
+
+def _pitcher_params(rng: np.random.Generator) -> Params:
+    bottom = _uniform(rng, 0.05, 0.066)
+    height = _uniform(rng, 0.16, 0.23)
+    params: Params = {
+        "bottom_radius": bottom,
+        "rim_radius": bottom * _uniform(rng, 0.75, 0.95),
+        "bulge": _uniform(rng, 0.0, 0.01),
+        "height": height,
+        "wall_thickness": _uniform(rng, 0.003, 0.005),
+        "bottom_thickness": _uniform(rng, 0.006, 0.009),
+    }
+    params.update(
+        _handle_params(
+            rng,
+            lambda z: float(_pitcher_wall(params, z)),
+            height,
+            params["bottom_thickness"],
+            center_fraction=(0.5, 0.6),
+            major=(0.035, 0.06),
+            half_thickness=(0.005, 0.007),
+            half_width=(0.008, 0.012),
+            gap=(0.02, 0.03),
+        )
+    )
+    spout = bool(rng.random() < 0.7)
+    params.update(
+        {
+            "spout": spout,
+            "spout_length": _uniform(rng, 0.015, 0.03) if spout else 0.0,
+            "spout_width": _uniform(rng, 0.03, 0.05) if spout else 0.0,
+            "spout_depth": _uniform(rng, 0.02, 0.03) if spout else 0.0,
+            "spout_rise": _uniform(rng, 0.005, 0.012) if spout else 0.0,
+        }
+    )
+    return params
+
+
+def _spout_solids(p: Params, spacing: float) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+    """(V-shaped spout wedge on -x at the rim, groove that hollows it into an open channel).
+
+    The wedge's V cross-section (top width, depth below its top edge, top height) varies
+    linearly from just inside the rim to the tip; the groove is the same V offset inwards by the
+    wall thickness, open upwards, and continued past both ends so that it opens into the cavity
+    and through the tip.
+    """
+    rim, h, wall = p["rim_radius"], p["height"], p["wall_thickness"]
+    inner_x, tip_x = -(rim - 2.0 * wall), -(rim + p["spout_length"])
+    width, depth, rise = p["spout_width"], p["spout_depth"], p["spout_rise"]
+    half_angle = np.arctan2(0.5 * width, depth)
+    open_top = h + rise + 0.03
+
+    def section(t: float) -> tuple[float, float, float, float]:
+        """(x, top height, half width at the top, depth) of the wedge at fraction t inner->tip."""
+        return (
+            inner_x + t * (tip_x - inner_x),
+            h + t * rise,
+            0.5 * width * (1.0 - 0.4 * t),
+            depth * (1.0 - 0.5 * t),
+        )
+
+    wedge, groove = [], []
+    for t in (0.0, 1.0):
+        x, top, half, drop = section(t)
+        wedge += [(x, -half, top), (x, half, top), (x, 0.0, top - drop)]
+    reach = 0.01 / abs(tip_x - inner_x)
+    for t in (-reach, 1.0 + reach):
+        x, top, _, drop = section(t)
+        bottom = top - drop + wall / np.sin(half_angle)
+        half_open = (open_top - bottom) * np.tan(half_angle)
+        groove += [(x, -half_open, open_top), (x, half_open, open_top), (x, 0.0, bottom)]
+    return _hull(np.array(wedge), spacing), _hull(np.array(groove), spacing)
+
+
+def _pitcher_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
+    z = np.linspace(0.002, p["height"], 48)
+    outer = np.vstack(
+        [
+            [(0.0, 0.0), (_pitcher_wall(p, 0.0) - 0.002, 0.0)],
+            np.column_stack([_pitcher_wall(p, z), z]),
+        ]
+    )
+    extras, cuts = [], []
+    if p["spout"]:
+        wedge, groove = _spout_solids(p, spacing)
+        extras, cuts = [wedge], [groove]
+    return _vessel_with_handle(p, outer, extras, cuts, spacing)
+
+
+@dataclass(frozen=True)
+class _ClassBuilder:
+    draw: Callable[[np.random.Generator], Params]
+    build: Callable[[Params, float], trimesh.Trimesh]
+    symmetry: str
+
+
+_CLASSES: dict[str, _ClassBuilder] = {
+    "bottle": _ClassBuilder(_bottle_params, _bottle_mesh, "cylindrical"),
+    "bowl": _ClassBuilder(_bowl_params, _bowl_mesh, "cylindrical"),
+    "box": _ClassBuilder(_box_params, _box_mesh, "none"),
+    "can": _ClassBuilder(_can_params, _can_mesh, "cylindrical"),
+    "clamp": _ClassBuilder(_clamp_params, _clamp_mesh, "none"),
+    "cup": _ClassBuilder(_cup_params, _cup_mesh, "cylindrical"),
+    "fruit": _ClassBuilder(_fruit_params, _fruit_mesh, "none"),
+    "jar": _ClassBuilder(_jar_params, _jar_mesh, "cylindrical"),
+    "mug": _ClassBuilder(_mug_params, _mug_mesh, "none"),
+    "pitcher": _ClassBuilder(_pitcher_params, _pitcher_mesh, "none"),
+    "tape": _ClassBuilder(_tape_params, _tape_mesh, "cylindrical"),
+}
+
+
+def procedural_classes() -> tuple[str, ...]:
+    """All procedural class names, sorted."""
+    return tuple(sorted(_CLASSES))
+
+
+def class_rng(class_name: str, instance: int, seed: int) -> np.random.Generator:
+    """The generator of an object's shape parameters: depends only on (class, instance, seed)."""
+    return np.random.default_rng([seed, instance, zlib.crc32(class_name.encode("utf-8"))])
+
+
+def make_procedural(
+    class_name: str, instance: int, seed: int, point_spacing: float = 0.005
+) -> ObjectModel:
+    """Build instance `instance` of a procedural class: a pure function of its arguments.
+
+    Args:
+        class_name: one of `procedural_classes()`.
+        instance: non-negative instance number (different instances differ in shape).
+        seed: non-negative seed of the library.
+        point_spacing: target spacing of surface points, metres; mesh vertices are
+            `MESH_SPACING_FACTOR` times that apart (no edge longer than 2 * point_spacing).
+
+    Returns:
+        the object in its canonical frame, with id '<class>-<instance:03d>'.
+
+    Raises:
+        ObjectSpecError: unknown class (the message lists the valid ones).
+        ValueError: negative instance or seed, non-positive spacing.
+    """
+    if class_name not in _CLASSES:
+        raise ObjectSpecError(
+            f"unknown object class {class_name!r}; valid classes: {', '.join(procedural_classes())}"
+        )
+    if int(instance) != instance or instance < 0 or int(seed) != seed or seed < 0:
+        raise ValueError(f"instance and seed must be non-negative integers, got {instance}, {seed}")
+    if not point_spacing > 0.0:
+        raise ValueError(f"point_spacing must be positive, got {point_spacing}")
+    instance, seed = int(instance), int(seed)
+    builder = _CLASSES[class_name]
+    params = builder.draw(class_rng(class_name, instance, seed))
+    mesh_spacing = MESH_SPACING_FACTOR * point_spacing
+    built = builder.build(params, mesh_spacing)
+    mesh, offset = to_canonical(built, max_edge=2.0 * point_spacing)
+    if not (mesh.is_watertight and mesh.volume > 0.0):
+        raise RuntimeError(
+            f"procedural {class_name} {instance} (seed {seed}) is not a closed solid"
+        )
+    params.update(
+        {
+            "canonical_offset": offset.tolist(),
+            "point_spacing": float(point_spacing),
+            "mesh_spacing": float(mesh_spacing),
+        }
+    )
+    key = [seed, instance, zlib.crc32(class_name.encode("utf-8"))]
+    points, normals = sample_surface_even(mesh, point_spacing, seed=[*key, 1])
+    return ObjectModel(
+        object_id=f"{class_name}-{instance:03d}",
+        class_name=class_name,
+        mesh=mesh,
+        symmetry=builder.symmetry,
+        grasps=procedural_grasps(class_name, mesh, params, seed=[*key, 2]),
+        surface_points=points,
+        surface_normals=normals,
+        source=f"procedural:{class_name}:{instance}:{seed}",
+        params=params,
+    )
