@@ -296,7 +296,8 @@ def test_mug_and_pitcher_have_handle_grasps_on_the_handle():
             obj = built(name, instance)
             handles = [g for g in obj.grasps if g.kind == "handle"]
             assert handles, (name, instance)
-            body_max_x = obj.params["canonical_offset"][0] + obj.params["rim_radius"]
+            # the body's half extent along y (no handle or spout there) is its largest radius
+            body_max_x = obj.params["canonical_offset"][0] + 0.5 * obj.mesh.extents[1]
             for grasp in handles:
                 origin = grasp.T_obj_grasp[:3, 3]
                 assert origin[0] > body_max_x  # out on the handle (+x), not on the body

@@ -134,12 +134,19 @@ def top_candidates(
     ]
 
 
-def side_candidates(from_sides: str, height: float = 0.0) -> list[GraspCandidate]:
-    """Horizontal grasps towards the z axis at z = `height` (canonical; default the bbox centre)
-    from each of `from_sides`: 'x' = from the -x side (approach +x, closing along y), 'y' = from
-    the -y side (approach +y, closing along x)."""
+def side_candidates(
+    from_sides: str, center: Sequence[float] = (0.0, 0.0, 0.0)
+) -> list[GraspCandidate]:
+    """Horizontal grasps with the origin at `center` (canonical; default the bbox centre) from
+    each of `from_sides`: 'x' = from the -x side (approach +x, closing along y), 'y' = from the -y
+    side (approach +y, closing along x)."""
     plans = {"x": (_X, _Y), "y": (_Y, _X)}
-    return [GraspCandidate(grasp_pose((0.0, 0.0, height), *plans[s]), "side") for s in from_sides]
+    return [GraspCandidate(grasp_pose(center, *plans[s]), "side") for s in from_sides]
+
+
+def _axis_xy(params: dict[str, Any]) -> tuple[float, float]:
+    """Canonical (x, y) of the axis of a body of revolution built about the build frame's z."""
+    return float(params["canonical_offset"][0]), float(params["canonical_offset"][1])
 
 
 def rim_candidate(params: dict[str, Any]) -> GraspCandidate:
@@ -184,36 +191,58 @@ def _clamp_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[Gra
 def _bottle_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
     """Top grasp on the cap; side grasps at the middle of the body (below the shoulder)."""
     body_middle = 0.5 * params["body_height"] + params["canonical_offset"][2]
-    return top_candidates(mesh, "x") + side_candidates("xy", height=body_middle)
+    return top_candidates(mesh, "x") + side_candidates("xy", (0.0, 0.0, body_middle))
+
+
+def _handled_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
+    """Mug and pitcher (handle on +x, spout on -x): top grasp across the body closing along y and
+    a side grasp from -x, both on the body's axis; a rim pinch; the handle grasps."""
+    x, y = _axis_xy(params)
+    return [
+        *top_candidates(mesh, "y", xy=(x, y)),
+        rim_candidate(params),
+        *side_candidates("x", (x, y, 0.0)),
+        *handle_candidates(params),
+    ]
+
+
+def _round_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
+    """Closed bodies of revolution (can, jar): one top grasp, side grasps from -x and -y."""
+    return top_candidates(mesh, "x") + side_candidates("xy")
+
+
+def _open_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
+    """Open bodies of revolution (cup, bowl, tape roll): a top grasp across the whole body, a
+    rim pinch, side grasps from -x and -y."""
+    return [*top_candidates(mesh, "x"), rim_candidate(params), *side_candidates("xy")]
+
+
+def _box_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
+    """Boxes: top grasps closing along x and along y, side grasps from -x and -y."""
+    return top_candidates(mesh, "xy") + side_candidates("xy")
+
+
+def _fruit_candidates(mesh: trimesh.Trimesh, params: dict[str, Any]) -> list[GraspCandidate]:
+    """Fruit: top grasps (x and y) closing at the widest part (half height, at most 4 cm
+    down), side grasps from -x and -y."""
+    depth = min(0.04, 0.5 * float(mesh.extents[2]))
+    return top_candidates(mesh, "xy", depth=depth) + side_candidates("xy")
 
 
 Planner = Callable[[trimesh.Trimesh, dict[str, Any]], list[GraspCandidate]]
 
 _PLANS: dict[str, Planner] = {
     "bottle": _bottle_candidates,
-    "bowl": lambda m, p: [*top_candidates(m, "x"), rim_candidate(p), *side_candidates("xy")],
-    "box": lambda m, p: top_candidates(m, "xy") + side_candidates("xy"),
-    "can": lambda m, p: top_candidates(m, "x") + side_candidates("xy"),
+    "bowl": _open_candidates,
+    "box": _box_candidates,
+    "can": _round_candidates,
     "clamp": _clamp_candidates,
-    "cup": lambda m, p: [*top_candidates(m, "x"), rim_candidate(p), *side_candidates("xy")],
-    "fruit": lambda m, p: (
-        top_candidates(m, "xy", depth=min(0.04, 0.5 * m.extents[2])) + side_candidates("xy")
-    ),
-    "jar": lambda m, p: top_candidates(m, "x") + side_candidates("xy"),
-    # handle on +x: top grasps close along y, side grasps come from -x only
-    "mug": lambda m, p: [
-        *top_candidates(m, "y"),
-        rim_candidate(p),
-        *side_candidates("x"),
-        *handle_candidates(p),
-    ],
-    "pitcher": lambda m, p: [
-        *top_candidates(m, "y"),
-        rim_candidate(p),
-        *side_candidates("x"),
-        *handle_candidates(p),
-    ],
-    "tape": lambda m, p: [*top_candidates(m, "x"), rim_candidate(p), *side_candidates("xy")],
+    "cup": _open_candidates,
+    "fruit": _fruit_candidates,
+    "jar": _round_candidates,
+    "mug": _handled_candidates,
+    "pitcher": _handled_candidates,
+    "tape": _open_candidates,
 }
 
 

@@ -423,17 +423,17 @@ def _blob_radius(directions: np.ndarray, params: Params) -> np.ndarray:
 def blob(params: Params, spacing: float) -> trimesh.Trimesh:
     """A star-shaped closed surface r(direction) (see `_blob_radius`), vertices about `spacing`
     apart: a Fibonacci sphere triangulated by its convex hull, then mapped radially."""
-    area_per_vertex = 0.5 * np.sqrt(3.0) * spacing**2
-    a, b, c = params["semi_axes"]
-    count = int(4.0 * np.pi * (a * b * c) ** (2.0 / 3.0) / area_per_vertex)
-    for _ in range(2):
+    area_per_vertex = 0.5 * np.sqrt(3.0) * spacing**2  # equilateral triangles of side spacing
+
+    def with_vertices(count: int) -> trimesh.Trimesh:
         sphere = trimesh.convex.convex_hull(_fibonacci_directions(max(count, 32)))
         directions = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
-        mesh = trimesh.Trimesh(
-            directions * _blob_radius(directions, params)[:, None], sphere.faces, process=True
-        )
-        count = int(mesh.area / area_per_vertex)
-    return mesh
+        radius = _blob_radius(directions, params)
+        return trimesh.Trimesh(directions * radius[:, None], sphere.faces, process=True)
+
+    a, b, c = params["semi_axes"]
+    first = with_vertices(int(4.0 * np.pi * (a * b * c) ** (2.0 / 3.0) / area_per_vertex))
+    return with_vertices(int(first.area / area_per_vertex))  # corrected for the true area
 
 
 # --------------------------------------------------------------------------- classes
@@ -626,10 +626,6 @@ def _fruit_params(rng: np.random.Generator) -> Params:
         "bump_phases": rng.uniform(0.0, 2.0 * np.pi, count).tolist(),
         "bump_axes": axes.tolist(),
     }
-
-
-def _fruit_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
-    return blob(p, spacing)
 
 
 def _box_params(rng: np.random.Generator) -> Params:
@@ -901,7 +897,7 @@ _CLASSES: dict[str, _ClassBuilder] = {
     "can": _ClassBuilder(_can_params, _can_mesh, "cylindrical"),
     "clamp": _ClassBuilder(_clamp_params, _clamp_mesh, "none"),
     "cup": _ClassBuilder(_cup_params, _cup_mesh, "cylindrical"),
-    "fruit": _ClassBuilder(_fruit_params, _fruit_mesh, "none"),
+    "fruit": _ClassBuilder(_fruit_params, blob, "none"),
     "jar": _ClassBuilder(_jar_params, _jar_mesh, "cylindrical"),
     "mug": _ClassBuilder(_mug_params, _mug_mesh, "none"),
     "pitcher": _ClassBuilder(_pitcher_params, _pitcher_mesh, "none"),
@@ -914,9 +910,15 @@ def procedural_classes() -> tuple[str, ...]:
     return tuple(sorted(_CLASSES))
 
 
+def object_key(class_name: str, instance: int, seed: int) -> list[int]:
+    """[seed, instance, crc32(class name)]: the seed sequence of everything random about an
+    object (shape parameters; with a suffix 1 its surface samples, 2 its grasp fitting)."""
+    return [seed, instance, zlib.crc32(class_name.encode("utf-8"))]
+
+
 def class_rng(class_name: str, instance: int, seed: int) -> np.random.Generator:
     """The generator of an object's shape parameters: depends only on (class, instance, seed)."""
-    return np.random.default_rng([seed, instance, zlib.crc32(class_name.encode("utf-8"))])
+    return np.random.default_rng(object_key(class_name, instance, seed))
 
 
 def make_procedural(
@@ -963,7 +965,7 @@ def make_procedural(
             "mesh_spacing": float(mesh_spacing),
         }
     )
-    key = [seed, instance, zlib.crc32(class_name.encode("utf-8"))]
+    key = object_key(class_name, instance, seed)
     points, normals = sample_surface_even(mesh, point_spacing, seed=[*key, 1])
     return ObjectModel(
         object_id=f"{class_name}-{instance:03d}",
