@@ -197,15 +197,23 @@ def test_extrude_falls_back_to_exact_triangulation(monkeypatch):
 
 
 def test_surface_points_lie_on_the_surface_with_outward_normals():
+    # independent check by open3d's signed distance (negative inside the closed mesh)
+    o3d = pytest.importorskip("open3d")
     obj = built("mug", 1)
-    points = obj.surface_points.astype(np.float64)
-    normals = obj.surface_normals.astype(np.float64)
-    _, distance, _ = obj.mesh.nearest.on_surface(points[:500])
-    assert distance.max() < 1e-6
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)),
+        o3d.core.Tensor(obj.mesh.faces.astype(np.uint32)),
+    )
+
+    def signed_distance(points: np.ndarray) -> np.ndarray:
+        return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+    points, normals = obj.surface_points, obj.surface_normals
+    assert np.abs(signed_distance(points)).max() < 1e-5
     step = 0.5e-3
-    outside = obj.mesh.contains(points + step * normals)
-    inside = obj.mesh.contains(points - step * normals)
-    assert outside.mean() < 0.02 and inside.mean() > 0.98
+    assert (signed_distance(points + step * normals) > 0).mean() > 0.98
+    assert (signed_distance(points - step * normals) < 0).mean() > 0.98
 
 
 def test_surface_points_are_evenly_spaced():
@@ -217,6 +225,25 @@ def test_surface_points_are_evenly_spaced():
     assert np.median(nearest) <= 1.3 * SPACING  # no holes
     per_area = len(points) / obj.mesh.area * SPACING**2
     assert 0.6 <= per_area <= 1.2
+
+
+def test_greedy_independent_set_matches_the_sequential_greedy_pass():
+    from render.objects.surface import greedy_independent_set
+
+    rng = np.random.default_rng(5)
+    points = rng.random((400, 2))
+    pairs = trimesh.points.PointCloud(np.column_stack([points, np.zeros(400)])).kdtree
+    pairs = pairs.query_pairs(0.06, output_type="ndarray")
+    priority = rng.permutation(400)
+    neighbours = {i: set() for i in range(400)}
+    for i, j in pairs:
+        neighbours[i].add(j)
+        neighbours[j].add(i)
+    expected = np.zeros(400, dtype=bool)
+    for i in np.argsort(-priority):  # highest priority first, drop neighbours of kept points
+        if not any(expected[j] for j in neighbours[i]):
+            expected[i] = True
+    np.testing.assert_array_equal(greedy_independent_set(400, pairs, priority), expected)
 
 
 def test_surface_point_density_is_uniform_on_top_and_side_of_a_can():

@@ -11,8 +11,8 @@ the approach (from `FINGER_REACH` behind the origin to `FINGER_PAD` beyond it) o
 local grasp, a rim wall or a handle, only the part nearest the origin, separated from the rest by
 gaps of at least `FINGER_GAP` along the closing axis). The origin is re-centred between the
 outermost surface points along the closing axis, and the width is their distance plus
-`GRASP_MARGIN`.
-Candidates wider than `MAX_GRASP_WIDTH` (the parallel gripper's opening) are dropped.
+`GRASP_MARGIN`. Candidates wider than `MAX_GRASP_WIDTH` (the parallel gripper's opening) are
+dropped.
 """
 
 from __future__ import annotations

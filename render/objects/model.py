@@ -85,11 +85,12 @@ class ObjectModel:
         class_name: class label ('mug', or the user's label for a mesh file).
         mesh: triangle mesh in metres in the canonical frame (origin at the axis-aligned bounding
             box centre, z up / symmetry axis), outward face winding, edges at most about twice
-            the point spacing. Watertight for every procedural class.
+            the point spacing. Watertight for every procedural class. Treat it as read-only
+            (copy before transforming): vertex indices are what visibility bitsets refer to.
         symmetry: 'cylindrical' (rotation about z leaves the shape unchanged) or 'none'.
         grasps: canonical grasp annotations (unscaled object frame).
         surface_points: (N, 3) float32 evenly spaced (Poisson-disk like) points on the surface,
-            canonical frame, about one per point_spacing**2 of area (read-only).
+            canonical frame, about 0.8 per point_spacing**2 of area, uniformly (read-only).
         surface_normals: (N, 3) float32 unit outward normals of the faces those points lie on.
         source: 'procedural:<class>:<instance>:<seed>' or the absolute path of the mesh file.
         params: json-serialisable parameters that made the object (shape parameters in the build

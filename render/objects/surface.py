@@ -136,8 +136,8 @@ def sample_surface_even(
 
     Dense uniform candidates (`oversample` per spacing**2 of area) are thinned greedily in random
     order so that no two kept points with similar normals lie closer than
-    `radius_factor * spacing`. The density of kept points is uniform over area (about 1.1 per
-    spacing**2 for the default radius), including on both sides of walls thinner than the radius.
+    `radius_factor * spacing`. The density of kept points is uniform over area (about 0.8 per
+    spacing**2 with the defaults), including on both sides of walls thinner than the radius.
 
     Args:
         mesh: triangle mesh, metres.
