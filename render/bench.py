@@ -2,9 +2,8 @@
 
     python -m render.bench --config configs/data/paper.py --json bench.json [--samples N]
 
-Runs the config's pipeline on ``--samples`` views spread over all of its objects (the config
-with ``poses_per_object`` lowered to fit; per-sample work does not depend on the count), and
-prints and writes:
+Generates ``--shards`` of the config's real shards, spread evenly over the dataset (so over its
+classes), once with one worker and once with the default number, and prints and writes:
 
 - ``samples_per_s``: the whole pipeline with the default number of workers, writing included,
   from the call to the last shard on disk (worker start-up included);
@@ -31,24 +30,26 @@ from pathlib import Path
 import numpy as np
 
 from dgcmjax.config import load_config, split_overrides
-from render.dataset import open_dataset
 from render.generate import generate, prepare
+from render.manifest import read_manifest
+from render.shards import ShardReader, shard_name
 from render.view_scene import ObjectViewRenderer
 
 
-def bare_render_rate(root: Path) -> float:
-    """Renders per second of the dataset's exact windows with bare ``ObjectViewRenderer``s.
+def bare_render_rate(root: Path, shards: list[int], objects: list) -> float:
+    """Renders per second of the generated shards' exact windows with bare ``ObjectViewRenderer``s.
 
     Like the pipeline, each shard gets a renderer holding just the objects it shows.
     """
-    ds = open_dataset(root)
+    size = read_manifest(root)["crop_size"]
     elapsed, count = 0.0, 0
-    for shard in ds.shards:
-        len(shard)  # opens it and loads its meta
-        meta = shard.meta
-        indices = sorted({int(k) for k in meta["object_index"]})
+    for k in shards:
+        reader = ShardReader(root / "shards" / shard_name(k), size)
+        len(reader)  # opens it and loads its meta
+        meta = reader.meta
+        indices = sorted({int(i) for i in meta["object_index"]})
         local = {k: i for i, k in enumerate(indices)}
-        views = ObjectViewRenderer([ds.objects[k] for k in indices], ds.size)
+        views = ObjectViewRenderer([objects[i] for i in indices], size)
         jobs = [
             (
                 local[int(meta["object_index"][i])],
@@ -58,7 +59,7 @@ def bare_render_rate(root: Path) -> float:
             )
             for i in range(len(meta["object_index"]))
         ]
-        views.depth(*jobs[0])  # first frame outside the clock, as for the pipeline's warm worker
+        views.depth(*jobs[0])  # first frame outside the clock, as for a warm pipeline worker
         t0 = time.perf_counter()
         for job in jobs:
             views.depth(*job)
@@ -68,39 +69,55 @@ def bare_render_rate(root: Path) -> float:
     return count / elapsed
 
 
+def read_shard_meta(root: Path, shard: int) -> np.ndarray:
+    """Object indices of the samples of one generated shard."""
+    reader = ShardReader(root / "shards" / shard_name(shard), size=0)
+    len(reader)
+    return reader.meta["object_index"]
+
+
 def directory_bytes(root: Path) -> int:
     return sum(p.stat().st_size for p in (root / "shards").glob("*.zip"))
 
 
-def run(config, samples: int, workers: int | None, keep: Path | None = None) -> dict:
+def spread_shards(num_shards: int, count: int) -> list[int]:
+    """``count`` shard indices spread evenly over ``range(num_shards)`` (so over all classes)."""
+    count = max(1, min(count, num_shards))
+    return sorted({round(k * (num_shards - 1) / max(count - 1, 1)) for k in range(count)})
+
+
+def run(config, shards: int, workers: int | None) -> dict:
+    """Measure the config's pipeline on ``shards`` of its real shards spread over the dataset."""
     work = Path(tempfile.mkdtemp(prefix="render-bench-"))
     try:
-        # Build the objects once (not timed), then size the run to `samples` views.
         t0 = time.perf_counter()
-        _, objects = prepare(config, work / "objects-only", show_progress=True)
+        manifest, objects = prepare(config, work / "objects-only", show_progress=True)
         build_s = time.perf_counter() - t0
-        num_objects_hint = len(objects)
-        per_object = max(1, round(samples / (num_objects_hint * config.scales_per_pose)))
-        with config.unlocked():
-            config.poses_per_object = per_object
-            config.samples_per_shard = min(config.samples_per_shard, 20 * config.scales_per_pose)
+        picked = spread_shards(manifest["num_shards"], shards)
+        indices = ",".join(str(k) for k in picked)
         results = {}
         for name, n_workers in (("one", 1), ("default", workers)):
             out = work / name
             shutil.copytree(work / "objects-only" / "objects", out / "objects")
             results[name] = generate(
-                config, out, workers=n_workers, show_progress=True, prebuilt_objects=objects
+                config,
+                out,
+                workers=n_workers,
+                shard_indices=indices,
+                show_progress=True,
+                prebuilt_objects=objects,
             )
-        render_rate = bare_render_rate(work / "one")
+        render_rate = bare_render_rate(work / "one", picked, objects)
         one, default = results["one"], results["default"]
         n = one["samples"]
         stats = one["stats"]
         stage_ms = {k[:-2]: 1e3 * v / n for k, v in sorted(stats.items()) if k.endswith("_s")}
-        report = {
-            "config": config.objects,
+        shown = {int(k) for shard in picked for k in read_shard_meta(work / "one", shard)}
+        classes = sorted({objects[k].class_name for k in shown})
+        return {
             "samples": n,
-            "objects": num_objects_hint,
-            "poses_per_object": per_object,
+            "shards": picked,
+            "classes": classes,
             "workers": default["workers"],
             "samples_per_s": default["samples_per_s"],
             "samples_per_s_1worker": one["samples_per_s"],
@@ -113,9 +130,6 @@ def run(config, samples: int, workers: int | None, keep: Path | None = None) -> 
             "object_build_s": build_s,
             "cpu_count": os.cpu_count(),
         }
-        if keep is not None:
-            shutil.copytree(work / "default", keep, dirs_exist_ok=True)
-        return report
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -130,11 +144,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--config", required=True)
     parser.add_argument("--json", default=None, help="write the figures here as JSON")
-    parser.add_argument("--samples", type=int, default=4000, help="views per measured run")
+    parser.add_argument(
+        "--shards",
+        type=int,
+        default=12,
+        help="how many of the config's shards to generate, spread evenly",
+    )
     parser.add_argument("--workers", type=int, default=None, help="default: all cores")
     args = parser.parse_args(rest)
     config = load_config(args.config, overrides)
-    report = run(config, args.samples, args.workers)
+    report = run(config, args.shards, args.workers)
     text = json.dumps(report, indent=2, default=float)
     print(text)
     if args.json:

@@ -222,7 +222,10 @@ def generate(
             renderer.close()
         stats = dict(renderer.stats)
     else:
-        ctx = mp.get_context("spawn")
+        # A fork server: workers start as forks of a clean process that has already imported
+        # this module (no GL state inherited from the caller, no re-import per worker).
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["render.generate"])
         queue = ctx.Queue()
         with ctx.Pool(workers, _init_worker, (config.to_dict(), str(out), queue)) as pool:
             result = pool.map_async(_run_shard, todo, chunksize=1)

@@ -244,24 +244,47 @@ def posed_surface(
 
 
 @_jit
-def footprint_centroid(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """(3,) expected mean of a pinhole view's mask points from surface samples (N, 3).
+def footprint_centroid(
+    points: np.ndarray, normals: np.ndarray, f: float, cell_px: float, tolerance: float
+) -> np.ndarray:
+    """(3,) expected mean camera-frame point of a view's mask, from surface samples (N, 3).
 
-    Front-facing samples are weighted by the image area their (equal) surface patches cover,
-    ``cos(incidence) * r / z^3``; exact for convex objects.
+    Samples that face the camera and survive a coarse z-buffer (cells of ``cell_px`` pixels at
+    focal length ``f``; a sample counts if within ``tolerance`` metres of its cell's nearest) are
+    weighted by the image area their equal surface patches cover, ``cos(incidence) r / z^3``.
+    Exact for convex objects; the z-buffer removes most self-occluded samples of concave ones.
     """
+    n = points.shape[0]
+    u = np.empty(n)
+    v = np.empty(n)
+    front = np.zeros(n, dtype=np.bool_)
+    u_lo, u_hi, v_lo, v_hi = np.inf, -np.inf, np.inf, -np.inf
+    for k in range(n):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        if pz > 0 and normals[k, 0] * px + normals[k, 1] * py + normals[k, 2] * pz < 0:
+            front[k] = True
+            u[k] = f * px / pz / cell_px
+            v[k] = f * py / pz / cell_px
+            u_lo, u_hi = min(u_lo, u[k]), max(u_hi, u[k])
+            v_lo, v_hi = min(v_lo, v[k]), max(v_hi, v[k])
+    cols = int(u_hi - u_lo) + 1 if u_hi >= u_lo else 0
+    rows = int(v_hi - v_lo) + 1 if v_hi >= v_lo else 0
+    nearest = np.full((max(rows, 1), max(cols, 1)), np.inf)
+    for k in range(n):
+        if front[k]:
+            i, j = int(v[k] - v_lo), int(u[k] - u_lo)
+            nearest[i, j] = min(nearest[i, j], points[k, 2])
     acc = np.zeros(3)
     total = 0.0
-    for k in range(points.shape[0]):
+    for k in range(n):
+        if not front[k] or points[k, 2] > nearest[int(v[k] - v_lo), int(u[k] - u_lo)] + tolerance:
+            continue
         px, py, pz = points[k, 0], points[k, 1], points[k, 2]
         r = math.sqrt(px * px + py * py + pz * pz)
         cos_incidence = -(normals[k, 0] * px + normals[k, 1] * py + normals[k, 2] * pz) / r
-        if cos_incidence > 0 and pz > 0:
-            weight = cos_incidence * r / (pz * pz * pz)
-            acc[0] += weight * px
-            acc[1] += weight * py
-            acc[2] += weight * pz
-            total += weight
+        weight = cos_incidence * r / (pz * pz * pz)
+        acc += weight * points[k]
+        total += weight
     return acc / total
 
 
@@ -301,3 +324,53 @@ def points_and_vdnoc(
                 vdnoc[i, j, 1] = (points[i, j, 1] - center[1]) / extent[1]
                 vdnoc[i, j, 2] = -(points[i, j, 2] - center[2]) / extent[2]
     return points, vdnoc, center, extent
+
+
+@_jit
+def mask_mean_point(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float):
+    """Mean camera-frame point (3,) of the pixels with depth > 0, and whether any touches the
+    image border (then the object may extend beyond the image and the mean is partial)."""
+    h, w = depth.shape
+    acc = np.zeros(3)
+    n = 0
+    border = False
+    for i in range(h):
+        for j in range(w):
+            z = np.float64(depth[i, j])
+            if z > 0:
+                acc[0] += (j + 0.5 - cx) / fx * z
+                acc[1] += (i + 0.5 - cy) / fy * z
+                acc[2] += z
+                n += 1
+                border = border or i == 0 or j == 0 or i == h - 1 or j == w - 1
+    return acc / max(n, 1), border, n
+
+
+@_jit
+def pack_crop(depth: np.ndarray, normals: np.ndarray, resolution: float) -> np.ndarray:
+    """Bytes of a crop as stored (render.shards): mask bits (``np.packbits`` order), then the
+    depth of the mask's pixels in units of ``resolution`` (uint16 little-endian), then their
+    normals x 127 (int8 x 3), pixels in row-major order. The mask is ``depth > 0``."""
+    h, w = depth.shape
+    n_mask = (h * w + 7) // 8
+    count = 0
+    for i in range(h):
+        for j in range(w):
+            if depth[i, j] > 0:
+                count += 1
+    out = np.zeros(n_mask + 5 * count, dtype=np.uint8)
+    k = 0
+    for i in range(h):
+        for j in range(w):
+            if depth[i, j] > 0:
+                bit = i * w + j
+                out[bit >> 3] |= np.uint8(128 >> (bit & 7))
+                q = min(max(round(depth[i, j] / resolution), 1), 65535)
+                out[n_mask + 2 * k] = q & 255
+                out[n_mask + 2 * k + 1] = q >> 8
+                for c in range(3):
+                    out[n_mask + 2 * count + 3 * k + c] = np.uint8(
+                        np.int8(round(normals[i, j, c] * 127.0)) & 255
+                    )
+                k += 1
+    return out

@@ -2,7 +2,7 @@
 
 Layout of ``shards/NNNNN.zip`` (format version ``FORMAT``):
 
-- ``samples/<g>.bin`` (deflated): sample ``g``'s images as concatenated little-endian bytes:
+- ``samples/<g>.bin`` (stored, or deflated when ``compress_level`` > 0): sample ``g``'s images as concatenated little-endian bytes:
   the object mask ``packbits(bool (S, S))``; for the M mask pixels in row-major order, depth
   ``uint16 (M,)`` in units of the manifest's ``depth_resolution_m`` and normals ``int8 (M, 3)``
   (unit normal x 127); then the visible surface points ``packbits(bool (N,))``.
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from render import kernels
 from render.synth import RenderedSample
 
 FORMAT = 1
@@ -71,17 +72,8 @@ class EncodedImages:
 def encode_images(sample: RenderedSample, depth_resolution_m: float) -> bytes:
     """Mask bits, then depth and normals of the mask's pixels only, then the visible bits."""
     crop = sample.crop
-    mask = crop.mask
-    depth_q = np.round(crop.depth[mask] / depth_resolution_m).astype("<u2")
-    normals_q = np.round(crop.normals[mask] * 127.0).astype(np.int8)
-    return b"".join(
-        (
-            np.packbits(mask).tobytes(),
-            depth_q.tobytes(),
-            normals_q.tobytes(),
-            np.packbits(sample.visible).tobytes(),
-        )
-    )
+    packed = kernels.pack_crop(crop.depth, crop.normals, depth_resolution_m)
+    return packed.tobytes() + np.packbits(sample.visible).tobytes()
 
 
 def decode_images(blob: bytes, size: int) -> EncodedImages:
@@ -124,7 +116,8 @@ class ShardWriter:
         self.level = compress_level
         self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
-        self._zip = zipfile.ZipFile(self.tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=self.level)
+        method = zipfile.ZIP_DEFLATED if self.level > 0 else zipfile.ZIP_STORED
+        self._zip = zipfile.ZipFile(self.tmp, "w", method, compresslevel=self.level or None)
         self._meta: dict[str, list[np.ndarray]] = {k: [] for k in META_FIELDS}
 
     def add(self, g: int, blob: bytes, meta: dict[str, np.ndarray]) -> None:

@@ -6,8 +6,9 @@ random draws come from ``default_rng([seed, object, pose])``, so any subset of s
 a single view) is reproduced exactly anywhere.
 
 The crop follows the paper and :mod:`render.preprocess`: centred on the projection of the mask's
-3D centroid, 30 cm wide there. The centroid is predicted from the object's front-facing surface
-points weighted by their image footprint, the window rendered directly at S x S, and the centroid
+3D centroid, 30 cm wide there. The centroid is predicted from the object's surface points that
+face the camera and pass a coarse z-buffer, weighted by their image footprint
+(:func:`render.kernels.footprint_centroid`); the window is rendered directly at S x S, and the centroid
 then measured on the rendered mask; if the measured window differs from the predicted one by more
 than ``RECROP_TOLERANCE_PX`` crop pixels the crop is rendered again around the measured centroid
 (counted in ``stats['recrops']``).
@@ -27,13 +28,15 @@ import numpy as np
 from render import kernels
 from render.camera import Intrinsics, crop_window
 from render.poses import PoseSampler, ViewParams, pose_from_view
-from render.preprocess import Crop, finish_crop, intrinsic_params, mask_centroid
+from render.preprocess import Crop, finish_crop, intrinsic_params
 from render.view_scene import ObjectViewRenderer
 
 if TYPE_CHECKING:
     from render.objects import ObjectModel
 
-RECROP_TOLERANCE_PX = 1.0
+RECROP_TOLERANCE_PX = 2.0  # crop pixels (1.5 % of a 128 px crop, ~5 mm at the object)
+CENTROID_CELL_PX = 3.0  # z-buffer cell of the centroid prediction, full-image pixels
+CENTROID_DEPTH_TOLERANCE_M = 0.02  # a sample within this of its cell's nearest counts as seen
 
 
 @dataclass(frozen=True)
@@ -66,11 +69,12 @@ class RenderedSample:
     visible: np.ndarray  # (N,) bool over the object's surface points
 
 
-def posed_surface(obj: ObjectModel, T_cam_obj: np.ndarray, scale: np.ndarray):
-    """Camera-frame surface points (N, 3) and unit normals (N, 3) of the scaled, posed object."""
+def posed_surface(surface: tuple[np.ndarray, np.ndarray], T_cam_obj: np.ndarray, scale: np.ndarray):
+    """Camera-frame points (N, 3) and unit normals (N, 3) of canonical surface samples
+    ``surface = (points, normals)`` (float64) after per-axis ``scale`` and pose ``T_cam_obj``."""
     return kernels.posed_surface(
-        obj.surface_points.astype(np.float64),
-        obj.surface_normals.astype(np.float64),
+        surface[0],
+        surface[1],
         np.ascontiguousarray(T_cam_obj[:3, :3]),
         np.ascontiguousarray(T_cam_obj[:3, 3]),
         np.asarray(scale, dtype=np.float64),
@@ -100,6 +104,10 @@ class SampleRenderer:
             scales_per_pose=config.scales_per_pose,
             image_margin=config.image_margin,
         )
+        self._surfaces = [
+            (o.surface_points.astype(np.float64), o.surface_normals.astype(np.float64))
+            for o in self.objects
+        ]
         self._views: ObjectViewRenderer | None = None
         self._view_objects: tuple[int, ...] = ()
         self.stats: dict[str, float] = defaultdict(float)  # seconds per stage, counts
@@ -155,25 +163,25 @@ class SampleRenderer:
     def render(self, g: int) -> RenderedSample:
         cfg = self.config
         index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
-        obj = self.objects[index.object_index]
         t = time.perf_counter()
         view, T, scales = self.pose(index.object_index, index.pose_index)
         scale = scales[index.scale_index]
-        points, normals = posed_surface(obj, T, scale)
-        center = kernels.footprint_centroid(points, normals)
+        points, normals = posed_surface(self._surfaces[index.object_index], T, scale)
+        center = kernels.footprint_centroid(
+            points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
+        )
         t = self._tick("pose", t)
         window, depth, t = self._render_crop(index.object_index, T, scale, center)
-        mask = depth > 0
-        if mask.any() and not (
-            mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
-        ):
-            measured = mask_centroid(depth, mask, window.K_crop(self.K))
+        measured, on_border, count = kernels.mask_mean_point(
+            depth, *intrinsic_params(window.K_crop(self.K))
+        )
+        if count and not on_border:  # a clipped mask's centroid is not the object's
             again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
             shift = np.abs(again.box - window.box).max() * cfg.crop_size / window.w
             if shift > RECROP_TOLERANCE_PX:
                 self.stats["recrops"] += 1
                 window, depth, t = self._render_crop(index.object_index, T, scale, measured)
-                mask = depth > 0
+        mask = depth > 0
         t = self._tick("measure", t)
         crop = finish_crop(window, self.K, depth, mask)
         t = self._tick("normals_vdnoc", t)

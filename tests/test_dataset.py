@@ -190,7 +190,7 @@ def test_corrupt_and_truncated_shards_are_named(tmp_path, tiny_dataset):
     # Flip bytes inside a member: the CRC catches it.
     other = root / "shards" / "00002.zip"
     blob = bytearray(other.read_bytes())
-    blob[200:220] = bytes(20)
+    blob[200:220] = bytes(b ^ 0xFF for b in blob[200:220])
     other.write_bytes(bytes(blob))
     with pytest.raises(ShardError, match="00002.zip"):
         open_dataset(root)[20]

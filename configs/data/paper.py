@@ -28,5 +28,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.visibility_tolerance_m = 0.005  # a surface point is visible within this of the depth
     c.depth_resolution_m = 1e-4  # depth is stored as uint16 multiples of this
     c.samples_per_shard = 500
-    c.compress_level = 1  # zlib level of the shard members
+    # zlib level of the shard members; 0 stores them. Packed samples (mask bits + the object's
+    # pixels) are ~14 KB and deflate only 1.5x for 0.2 ms a sample on a 2-core CPU.
+    c.compress_level = 0
     return c
