@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--shards",
         type=int,
-        default=12,
+        default=24,
         help="how many of the config's shards to generate, spread evenly",
     )
     parser.add_argument("--workers", type=int, default=None, help="default: all cores")

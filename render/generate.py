@@ -24,6 +24,7 @@ from tqdm import tqdm
 from dgcmjax.config import load_config, split_overrides
 from render.manifest import (
     DatasetError,
+    StoredObjects,
     build_manifest,
     check_compatible,
     load_object,
@@ -35,9 +36,9 @@ from render.objects import ObjectModel, parse_objects
 from render.shards import ShardWriter, encode_images, sample_meta, shard_name
 from render.synth import SampleRenderer, num_samples
 
-# One rasteriser thread per process: workers are processes, and llvmpipe's own threads would
-# only contend with them for the same cores.
-os.environ.setdefault("LP_NUM_THREADS", "1")
+# Mesa's llvmpipe rasterises in the calling thread: workers are processes, and rasteriser threads
+# would only contend with them for the same cores (0 measured fastest, also for one process).
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 
 def shard_range(k: int, total: int, num_shards: int) -> range:
@@ -117,7 +118,7 @@ def write_shard(
     out: Path,
     k: int,
     samples: range,
-    on_sample: Callable[[], None] | None = None,
+    on_progress: Callable[[int], None] | None = None,
 ) -> Path:
     """Render and write shard ``k`` (samples ``samples``) atomically; returns its path."""
     cfg = renderer.config
@@ -127,13 +128,15 @@ def write_shard(
         path, {"shard": k, "first": samples.start, "stop": samples.stop}, cfg.compress_level
     )
     try:
-        for g in samples:
-            sample = renderer.render(g)
+        for start in range(samples.start, samples.stop, RENDER_BATCH):
+            batch = range(start, min(start + RENDER_BATCH, samples.stop))
+            rendered = renderer.render_batch(batch)
             t = time.perf_counter()
-            writer.add(g, encode_images(sample, cfg.depth_resolution_m), sample_meta(sample, g))
+            for g, sample in zip(batch, rendered, strict=True):
+                writer.add(g, encode_images(sample, cfg.depth_resolution_m), sample_meta(sample, g))
             renderer.stats["write_s"] += time.perf_counter() - t
-            if on_sample is not None:
-                on_sample()
+            if on_progress is not None:
+                on_progress(len(batch))
         t = time.perf_counter()
         writer.commit()
         renderer.stats["write_s"] += time.perf_counter() - t
@@ -145,13 +148,14 @@ def write_shard(
 
 # -- worker processes ---------------------------------------------------------------------------
 _worker: dict = {}
+RENDER_BATCH = 16  # samples rendered together (render.synth.SampleRenderer.render_batch)
 
 
 def _init_worker(config_dict: dict, out: str, queue) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     config = ml_collections.ConfigDict(config_dict)
     manifest = read_manifest(Path(out))
-    objects = [load_object(Path(out), e) for e in manifest["objects"]]
+    objects = StoredObjects(Path(out), manifest["objects"])
     _worker.update(
         renderer=SampleRenderer(config, objects),
         out=Path(out),
@@ -167,8 +171,8 @@ def _run_shard(k: int) -> dict:
     renderer.stats.clear()
     pending = [0]
 
-    def tick() -> None:
-        pending[0] += 1
+    def tick(n: int) -> None:
+        pending[0] += n
         if pending[0] >= 8:
             w["queue"].put(pending[0])
             pending[0] = 0
@@ -207,6 +211,10 @@ def generate(
     ]
     total, n = manifest["num_samples"], manifest["num_shards"]
     count = sum(len(shard_range(k, total, n)) for k in todo)
+    # Longest first (cost ~ vertices rendered), so no worker is left with a big shard at the end.
+    per_object = config.poses_per_object * config.scales_per_pose
+    vertices = [len(o.mesh.vertices) for o in objects]
+    todo.sort(key=lambda k: -sum(vertices[g // per_object] for g in shard_range(k, total, n)))
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     stats: dict[str, float] = {}
     bar = tqdm(
@@ -217,7 +225,7 @@ def generate(
         renderer = SampleRenderer(config, objects)
         try:
             for k in todo:
-                write_shard(renderer, out, k, shard_range(k, total, n), lambda: bar.update(1))
+                write_shard(renderer, out, k, shard_range(k, total, n), bar.update)
         finally:
             renderer.close()
         stats = dict(renderer.stats)

@@ -66,33 +66,40 @@ def smoothed_depth(
     """
     h, w = depth.shape
     taps = gaussian_taps(sigma, radius)
-    # Horizontal pass on rows that the vertical pass will read.
-    hr0, hr1 = max(r0 - radius, 0), min(r1 + radius, h)
-    num_h = np.zeros((hr1 - hr0, c1 - c0), dtype=np.float32)
-    den_h = np.zeros((hr1 - hr0, c1 - c0), dtype=np.float32)
-    for i in range(hr0, hr1):
-        for j in range(c0, c1):
-            num = np.float32(0.0)
-            den = np.float32(0.0)
-            for k in range(-radius, radius + 1):
-                jj = j + k
-                if 0 <= jj < w and valid[i, jj]:
-                    num += taps[k + radius] * depth[i, jj]
-                    den += taps[k + radius]
-            num_h[i - hr0, j - c0] = num
-            den_h[i - hr0, j - c0] = den
-    out = np.zeros((r1 - r0, c1 - c0), dtype=np.float32)
-    for i in range(r0, r1):
-        for j in range(c1 - c0):
-            num = np.float32(0.0)
-            den = np.float32(0.0)
-            for k in range(-radius, radius + 1):
-                ii = i + k
-                if hr0 <= ii < hr1:
-                    num += taps[k + radius] * num_h[ii - hr0, j]
-                    den += taps[k + radius] * den_h[ii - hr0, j]
-            if den > 1e-4:
-                out[i - r0, j] = num / den
+    # Zero-padded copies of z*v and v around the box, so the tap loops need no bounds checks.
+    pr0, pc0 = r0 - 2 * radius, c0 - radius
+    ph, pw = r1 - r0 + 4 * radius, c1 - c0 + 2 * radius
+    zv = np.zeros((ph, pw), dtype=np.float32)
+    vv = np.zeros((ph, pw), dtype=np.float32)
+    for i in range(max(pr0, 0), min(pr0 + ph, h)):
+        for j in range(max(pc0, 0), min(pc0 + pw, w)):
+            if valid[i, j]:
+                zv[i - pr0, j - pc0] = depth[i, j]
+                vv[i - pr0, j - pc0] = 1.0
+    bw = c1 - c0
+    rows_h = r1 - r0 + 2 * radius  # rows the vertical pass reads
+    # Tap loops outside, pixel loops inside: the inner loops vectorise.
+    num_h = np.zeros((rows_h, bw), dtype=np.float32)
+    den_h = np.zeros((rows_h, bw), dtype=np.float32)
+    for i in range(rows_h):
+        for k in range(2 * radius + 1):
+            t = taps[k]
+            for j in range(bw):
+                num_h[i, j] += t * zv[i + radius, j + k]
+                den_h[i, j] += t * vv[i + radius, j + k]
+    num_v = np.zeros((r1 - r0, bw), dtype=np.float32)
+    den_v = np.zeros((r1 - r0, bw), dtype=np.float32)
+    for i in range(r1 - r0):
+        for k in range(2 * radius + 1):
+            t = taps[k]
+            for j in range(bw):
+                num_v[i, j] += t * num_h[i + k, j]
+                den_v[i, j] += t * den_h[i + k, j]
+    out = np.zeros((r1 - r0, bw), dtype=np.float32)
+    for i in range(r1 - r0):
+        for j in range(bw):
+            if den_v[i, j] > 1e-4:
+                out[i, j] = num_v[i, j] / den_v[i, j]
     return out
 
 
@@ -327,15 +334,21 @@ def points_and_vdnoc(
 
 
 @_jit
-def mask_mean_point(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float):
-    """Mean camera-frame point (3,) of the pixels with depth > 0, and whether any touches the
-    image border (then the object may extend beyond the image and the mean is partial)."""
+def quantise_and_measure(
+    depth: np.ndarray, step: float, fx: float, fy: float, cx: float, cy: float
+):
+    """Round ``depth`` in place to multiples of ``step`` (as it will be stored), then return the
+    mean camera-frame point (3,) of the pixels with depth > 0, whether any of them touches the
+    image border (then the object may extend beyond the image and the mean is partial), and
+    their count."""
     h, w = depth.shape
     acc = np.zeros(3)
     n = 0
     border = False
     for i in range(h):
         for j in range(w):
+            if depth[i, j] > 0:
+                depth[i, j] = np.float32(max(round(depth[i, j] / step), 1) * step)
             z = np.float64(depth[i, j])
             if z > 0:
                 acc[0] += (j + 0.5 - cx) / fx * z

@@ -18,6 +18,7 @@ import json
 import os
 import platform
 from collections.abc import Sequence
+from functools import cache
 from importlib import metadata
 from pathlib import Path
 
@@ -176,3 +177,20 @@ def load_object(root: Path, entry: dict) -> ObjectModel:
         source=entry["source"],
         params=entry["params"],
     )
+
+
+class StoredObjects(Sequence[ObjectModel]):
+    """The objects of a dataset directory, each loaded on first access (a worker needs few)."""
+
+    def __init__(self, root: Path, entries: Sequence[dict]) -> None:
+        self.root = Path(root)
+        self.entries = list(entries)
+        self._load = cache(lambda k: load_object(self.root, self.entries[k]))
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, k):  # type: ignore[override]
+        if isinstance(k, slice):
+            return [self[i] for i in range(len(self))[k]]
+        return self._load(int(k) % len(self))

@@ -93,7 +93,7 @@ class SampleRenderer:
 
     def __init__(self, config: ml_collections.ConfigDict, objects: Sequence[ObjectModel]) -> None:
         self.config = config
-        self.objects = list(objects)
+        self.objects = objects
         self.camera = Intrinsics(**config.camera)
         self.K = self.camera.K
         self.sampler = PoseSampler(
@@ -104,14 +104,21 @@ class SampleRenderer:
             scales_per_pose=config.scales_per_pose,
             image_margin=config.image_margin,
         )
-        self._surfaces = [
-            (o.surface_points.astype(np.float64), o.surface_normals.astype(np.float64))
-            for o in self.objects
-        ]
+        self._surfaces: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._views: ObjectViewRenderer | None = None
         self._view_objects: tuple[int, ...] = ()
         self.stats: dict[str, float] = defaultdict(float)  # seconds per stage, counts
         self._pose_cache: dict[tuple[int, int], tuple[ViewParams, np.ndarray, np.ndarray]] = {}
+
+    def surface(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Object ``k``'s canonical surface points and normals as float64 (N, 3), cached."""
+        if k not in self._surfaces:
+            obj = self.objects[k]
+            self._surfaces[k] = (
+                obj.surface_points.astype(np.float64),
+                obj.surface_normals.astype(np.float64),
+            )
+        return self._surfaces[k]
 
     def use_objects(self, indices: Sequence[int]) -> None:
         """Load just these objects into the renderer (hidden ones still cost time a frame)."""
@@ -145,50 +152,72 @@ class SampleRenderer:
         self.stats[f"{stage}_s"] += t1 - t0
         return t1
 
-    def _render_crop(self, object_index: int, T: np.ndarray, scale: np.ndarray, center):
-        cfg = self.config
-        window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
+    def _render_depth(self, object_index: int, T: np.ndarray, scale: np.ndarray, window):
         if object_index not in self._view_objects:
             self.use_objects([object_index])
         assert self._views is not None
         local = self._view_objects.index(object_index)
-        t = time.perf_counter()
-        depth = self._views.depth(local, T, scale, window.K_crop(self.K))
-        t = self._tick("render", t)
+        return self._views.depth(local, T, scale, window.K_crop(self.K))
+
+    def _quantise_and_measure(self, depth: np.ndarray, window):
         # Quantise now, so everything derived here matches what a reader derives from storage.
-        step = cfg.depth_resolution_m
-        depth = (np.round(depth / step) * step).astype(np.float32)
-        return window, depth, t
+        return kernels.quantise_and_measure(
+            depth, self.config.depth_resolution_m, *intrinsic_params(window.K_crop(self.K))
+        )
 
     def render(self, g: int) -> RenderedSample:
+        """Sample ``g`` (see :meth:`render_batch`)."""
+        return self.render_batch([g])[0]
+
+    def render_batch(self, gs: Sequence[int]) -> list[RenderedSample]:
+        """Samples ``gs``, stage by stage: all poses, all renders, then all the per-pixel work.
+
+        Batching keeps each stage's code and data warm in the CPU caches (the rasteriser's
+        working set evicts everything else), which makes the whole ~1.4x faster here than
+        interleaving the stages sample by sample.
+        """
         cfg = self.config
-        index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
         t = time.perf_counter()
-        view, T, scales = self.pose(index.object_index, index.pose_index)
-        scale = scales[index.scale_index]
-        points, normals = posed_surface(self._surfaces[index.object_index], T, scale)
-        center = kernels.footprint_centroid(
-            points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
-        )
+        jobs = []
+        for g in gs:
+            index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
+            view, T, scales = self.pose(index.object_index, index.pose_index)
+            scale = scales[index.scale_index]
+            points, normals = posed_surface(self.surface(index.object_index), T, scale)
+            center = kernels.footprint_centroid(
+                points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
+            )
+            window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
+            jobs.append([index, view, T, scale, points, normals, window, None])
         t = self._tick("pose", t)
-        window, depth, t = self._render_crop(index.object_index, T, scale, center)
-        measured, on_border, count = kernels.mask_mean_point(
-            depth, *intrinsic_params(window.K_crop(self.K))
-        )
-        if count and not on_border:  # a clipped mask's centroid is not the object's
-            again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
-            shift = np.abs(again.box - window.box).max() * cfg.crop_size / window.w
-            if shift > RECROP_TOLERANCE_PX:
-                self.stats["recrops"] += 1
-                window, depth, t = self._render_crop(index.object_index, T, scale, measured)
-        mask = depth > 0
+        for job in jobs:
+            job[7] = self._render_depth(job[0].object_index, job[2], job[3], job[6])
+        t = self._tick("render", t)
+        recrop = []
+        for k, job in enumerate(jobs):
+            measured, on_border, count = self._quantise_and_measure(job[7], job[6])
+            if count and not on_border:  # a clipped mask's centroid is not the object's
+                again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
+                shift = np.abs(again.box - job[6].box).max() * cfg.crop_size / job[6].w
+                if shift > RECROP_TOLERANCE_PX:
+                    job[6] = again
+                    recrop.append(k)
         t = self._tick("measure", t)
-        crop = finish_crop(window, self.K, depth, mask)
+        for k in recrop:
+            job = jobs[k]
+            job[7] = self._render_depth(job[0].object_index, job[2], job[3], job[6])
+            self._quantise_and_measure(job[7], job[6])
+        self.stats["recrops"] += len(recrop)
+        t = self._tick("render", t)
+        crops = [finish_crop(job[6], self.K, job[7], job[7] > 0) for job in jobs]
         t = self._tick("normals_vdnoc", t)
-        visible = visible_points(points, normals, crop, cfg.visibility_tolerance_m)
+        samples = []
+        for job, crop in zip(jobs, crops, strict=True):
+            visible = visible_points(job[4], job[5], crop, cfg.visibility_tolerance_m)
+            samples.append(RenderedSample(job[0], job[1], job[2], job[3], crop, visible))
         self._tick("visibility", t)
-        self.stats["samples"] += 1
-        return RenderedSample(index, view, T, scale, crop, visible)
+        self.stats["samples"] += len(samples)
+        return samples
 
     def close(self) -> None:
         if self._views is not None:

@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from render.mjdepth import OffscreenRenderer
 
@@ -84,6 +83,8 @@ class ObjectViewRenderer:
         self.renderer = OffscreenRenderer(self.model, self.width, self.height)
         self.renderer.option.skingroup[HIDDEN_GROUP] = 0
         self._shown: tuple[int, tuple[float, ...]] | None = None
+        self._quat = np.zeros(4)
+        self._quat = np.zeros(4)
 
     def _show(self, index: int, scale: np.ndarray) -> None:
         key = (int(index), tuple(float(s) for s in scale))
@@ -109,7 +110,8 @@ class ObjectViewRenderer:
         """
         self._show(index, scale)
         self.data.mocap_pos[0] = T_cam_obj[:3, 3]
-        self.data.mocap_quat[0] = Rotation.from_matrix(T_cam_obj[:3, :3]).as_quat(scalar_first=True)
+        mujoco.mju_mat2Quat(self._quat, np.ascontiguousarray(T_cam_obj[:3, :3]).ravel())
+        self.data.mocap_quat[0] = self._quat
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         self.renderer.set_intrinsics(self._camera, K)
