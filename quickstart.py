@@ -34,9 +34,7 @@ def main() -> int:
         f"dataset: {summary['samples']} new samples in {out / 'data'} "
         f"({summary['samples_per_s']:.0f} samples/s with {summary['workers']} workers)"
     )
-    report = bench.run(
-        load_config(REPO / "configs" / "data" / "smoke.py"), samples=600, workers=None
-    )
+    report = bench.run(load_config(REPO / "configs" / "data" / "smoke.py"), shards=5, workers=None)
     (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     keys = (
         "samples_per_s",
@@ -46,6 +44,8 @@ def main() -> int:
         "workers_speedup",
         "bytes_per_sample",
     )
+    print("data-generation benchmark on the smoke config (seconds of work, so start-up weighs;")
+    print("`python -m render.bench --config configs/data/paper.py` measures at scale):")
     for key in keys:
         print(f"  {key:24s} {report[key]:10.2f}")
     sheet = preview(out / "data", out / "preview.png")

@@ -21,7 +21,7 @@ from pathlib import Path
 import ml_collections
 from tqdm import tqdm
 
-from dgcmjax.config import load_config, split_overrides
+from dgcmjax.config import ConfigError, load_config, split_overrides
 from render.manifest import (
     DatasetError,
     StoredObjects,
@@ -32,7 +32,7 @@ from render.manifest import (
     save_object,
     write_manifest,
 )
-from render.objects import ObjectModel, parse_objects
+from render.objects import MeshFileError, ObjectModel, ObjectSpecError, parse_objects
 from render.shards import ShardWriter, encode_images, sample_meta, shard_name
 from render.synth import SampleRenderer, num_samples
 
@@ -101,9 +101,9 @@ def prepare(
     manifest = build_manifest(config, objects, total, num_shards)
     if existing is not None:
         check_compatible(existing, manifest, out)
-    for obj in tqdm(objects, desc="objects", unit="obj", disable=not show_progress):
-        if not (out / "objects" / f"{obj.object_id}.npz").is_file():
-            save_object(out, obj)
+    unsaved = [o for o in objects if not (out / "objects" / f"{o.object_id}.npz").is_file()]
+    for obj in tqdm(unsaved, desc="objects", unit="obj", disable=not show_progress or not unsaved):
+        save_object(out, obj)
     write_manifest(out, manifest)
     return manifest, objects
 
@@ -271,10 +271,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--num-shards", type=int, default=None, help="shards in the dataset")
     parser.add_argument("--shard-index", default=None, help="only these shards: K, K1,K2, A-B")
     args = parser.parse_args(rest)
-    config = load_config(args.config, overrides)
     try:
+        config = load_config(args.config, overrides)
         summary = generate(config, args.out, args.workers, args.num_shards, args.shard_index)
-    except DatasetError as err:
+    except (ConfigError, DatasetError, MeshFileError, ObjectSpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 
-import mujoco
 import numpy as np
 
 # System packages that provide the OpenGL back ends MuJoCo can use off-screen (Debian names).
@@ -29,19 +28,29 @@ class RenderingUnavailableError(RuntimeError):
     """No OpenGL context could be created for off-screen rendering."""
 
 
-def _gl_context(width: int, height: int) -> mujoco.GLContext:
+def _unavailable(err: BaseException) -> RenderingUnavailableError:
     backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    packages = GL_PACKAGES.get(backend, GL_PACKAGES["egl"])
+    return RenderingUnavailableError(
+        f"MuJoCo cannot render off-screen with MUJOCO_GL={backend!r} "
+        f"({type(err).__name__}: {err}). Install the system packages: "
+        f"`apt-get install -y {packages}` (Mesa renders on the CPU, no GPU needed; "
+        "scripts/setup.sh does this), or set MUJOCO_GL to another back end (egl, osmesa)."
+    )
+
+
+# mujoco binds its OpenGL back end when imported, and a missing back end fails right there.
+try:
+    import mujoco
+except Exception as err:  # AttributeError, ImportError, OSError depending on what is missing
+    raise _unavailable(err) from err
+
+
+def _gl_context(width: int, height: int) -> mujoco.GLContext:
     try:
-        context = mujoco.GLContext(width, height)
-    except Exception as err:  # the back ends raise a zoo of types (ImportError, EGLError, ...)
-        packages = GL_PACKAGES.get(backend, GL_PACKAGES["egl"])
-        raise RenderingUnavailableError(
-            f"MuJoCo could not create an off-screen OpenGL context with MUJOCO_GL={backend!r} "
-            f"({type(err).__name__}: {err}). Install the system packages: "
-            f"`apt-get install -y {packages}` (Mesa renders on the CPU, no GPU needed), or set "
-            "MUJOCO_GL to another back end (egl, osmesa)."
-        ) from err
-    return context
+        return mujoco.GLContext(width, height)
+    except Exception as err:  # the back ends raise a zoo of types (EGLError, RuntimeError, ...)
+        raise _unavailable(err) from err
 
 
 class OffscreenRenderer:

@@ -11,10 +11,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 
-from render.mjdepth import OffscreenRenderer
+from render.mjdepth import OffscreenRenderer, mujoco
 
 if TYPE_CHECKING:
     from render.objects import ObjectModel

@@ -220,3 +220,40 @@ def test_overrides_keep_types():
 def test_missing_dataset_directory_says_how_to_make_one(tmp_path):
     with pytest.raises(DatasetError, match="render.generate"):
         open_dataset(tmp_path)
+
+
+def test_a_users_mesh_file_becomes_a_class(tmp_path):
+    from render.objects import make_procedural
+
+    mesh = make_procedural("jar", 3, 1).mesh.copy()
+    mesh.apply_scale(1000.0)  # millimetres, as many CAD exports
+    path = tmp_path / "drill.stl"
+    mesh.export(path)
+    cfg = tiny_data_config(objects=f"can,{path}:drill", poses_per_object=1)
+    generate(cfg, tmp_path / "data", workers=1, show_progress=False)
+    ds = open_dataset(tmp_path / "data")
+    assert ds.class_names == ["can", "drill"]
+    s = ds[len(ds) - 1]
+    assert s["class_name"] == "drill" and s["mask"].sum() > 100
+    np.testing.assert_allclose(ds.objects[1].mesh.extents, mesh.extents / 1000.0, atol=1e-4)
+
+
+def test_a_missing_mesh_file_is_named_on_the_command_line(tmp_path):
+    missing = tmp_path / "nowhere" / "cup.obj"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "render.generate",
+            "--config",
+            str(SMOKE),
+            "--out",
+            str(tmp_path / "d"),
+            f"--config.objects=can,{missing}:cup",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert str(missing) in result.stderr and "Traceback" not in result.stderr

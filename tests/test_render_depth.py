@@ -71,3 +71,16 @@ def test_switching_objects_and_scales_renders_the_right_mesh(objects):
         )
         assert ((depth > 0) == (expected > 0)).mean() >= 0.99
     views.close()
+
+
+def test_a_missing_opengl_back_end_names_the_fix():
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "no-such-backend"}
+    result = subprocess.run(
+        [sys.executable, "-c", "import render.view_scene"], env=env, capture_output=True, text=True
+    )
+    assert result.returncode != 0
+    assert "RenderingUnavailableError" in result.stderr and "apt-get install" in result.stderr
