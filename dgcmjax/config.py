@@ -7,11 +7,13 @@ names it and the closest valid names. Values keep their declared types.
 
 from __future__ import annotations
 
+import argparse
 import ast
 import difflib
 import importlib.util
 import json
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -114,3 +116,19 @@ def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def config_to_json(config: ml_collections.ConfigDict) -> str:
     """Stable JSON text of a config (sorted keys), used to compare and record configs."""
     return json.dumps(config.to_dict(), sort_keys=True, default=list)
+
+
+def config_command_line(
+    prog: str, doc: str | None, argv: Sequence[str] | None = None
+) -> tuple[argparse.ArgumentParser, list[str], list[str]]:
+    """A parser for a ``--config PATH [--config.x=y ...]`` command, the rest of argv, overrides.
+
+    Add the command's own arguments to the parser, then ``parser.parse_args(rest)`` and
+    ``load_config(args.config, overrides)``.
+    """
+    rest, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
+    parser = argparse.ArgumentParser(
+        prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--config", required=True, help="a config file (configs/*/*.py)")
+    return parser, rest, overrides

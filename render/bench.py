@@ -18,18 +18,16 @@ classes), once with one worker and once with the default number, and prints and 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from dgcmjax.config import load_config, split_overrides
+from dgcmjax.config import config_command_line, load_config
 from render.generate import generate, prepare
 from render.manifest import read_manifest
 from render.shards import ShardReader, shard_name
@@ -135,14 +133,7 @@ def run(config, shards: int, workers: int | None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    rest, overrides = split_overrides(argv)
-    parser = argparse.ArgumentParser(
-        prog="python -m render.bench",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--config", required=True)
+    parser, rest, overrides = config_command_line("python -m render.bench", __doc__, argv)
     parser.add_argument("--json", default=None, help="write the figures here as JSON")
     parser.add_argument(
         "--shards",

@@ -10,7 +10,6 @@ shards (a shard file exists only once it is complete) and removes leftovers of k
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import os
 import sys
@@ -21,7 +20,7 @@ from pathlib import Path
 import ml_collections
 from tqdm import tqdm
 
-from dgcmjax.config import ConfigError, load_config, split_overrides
+from dgcmjax.config import ConfigError, config_command_line, load_config
 from render.manifest import (
     DatasetError,
     StoredObjects,
@@ -258,14 +257,7 @@ def generate(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    rest, overrides = split_overrides(argv)
-    parser = argparse.ArgumentParser(
-        prog="python -m render.generate",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--config", required=True, help="a data config file (configs/data/*.py)")
+    parser, rest, overrides = config_command_line("python -m render.generate", __doc__, argv)
     parser.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
     parser.add_argument("--num-shards", type=int, default=None, help="shards in the dataset")

@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 
 from render import kernels
-from render.camera import Intrinsics, crop_window
+from render.camera import CropWindow, Intrinsics, crop_window
 from render.poses import PoseSampler, ViewParams, pose_from_view
 from render.preprocess import Crop, finish_crop, intrinsic_params
 from render.view_scene import ObjectViewRenderer
@@ -67,6 +67,20 @@ class RenderedSample:
     scale: np.ndarray  # (3,)
     crop: Crop
     visible: np.ndarray  # (N,) bool over the object's surface points
+
+
+@dataclass
+class _Job:
+    """A sample in flight through :meth:`SampleRenderer.render_batch`."""
+
+    index: SampleIndex
+    view: ViewParams
+    T_cam_obj: np.ndarray
+    scale: np.ndarray
+    points: np.ndarray  # (N, 3) posed surface samples, camera frame
+    normals: np.ndarray  # (N, 3)
+    window: CropWindow
+    depth: np.ndarray | None = None  # (S, S) metres once rendered
 
 
 def posed_surface(surface: tuple[np.ndarray, np.ndarray], T_cam_obj: np.ndarray, scale: np.ndarray):
@@ -152,17 +166,18 @@ class SampleRenderer:
         self.stats[f"{stage}_s"] += t1 - t0
         return t1
 
-    def _render_depth(self, object_index: int, T: np.ndarray, scale: np.ndarray, window):
-        if object_index not in self._view_objects:
-            self.use_objects([object_index])
+    def _render_depth(self, job: _Job) -> np.ndarray:
+        k = job.index.object_index
+        if k not in self._view_objects:
+            self.use_objects([k])
         assert self._views is not None
-        local = self._view_objects.index(object_index)
-        return self._views.depth(local, T, scale, window.K_crop(self.K))
+        local = self._view_objects.index(k)
+        return self._views.depth(local, job.T_cam_obj, job.scale, job.window.K_crop(self.K))
 
-    def _quantise_and_measure(self, depth: np.ndarray, window):
+    def _quantise_and_measure(self, job: _Job):
         # Quantise now, so everything derived here matches what a reader derives from storage.
         return kernels.quantise_and_measure(
-            depth, self.config.depth_resolution_m, *intrinsic_params(window.K_crop(self.K))
+            job.depth, self.config.depth_resolution_m, *intrinsic_params(job.window.K_crop(self.K))
         )
 
     def render(self, g: int) -> RenderedSample:
@@ -173,51 +188,60 @@ class SampleRenderer:
         """Samples ``gs``, stage by stage: all poses, all renders, then all the per-pixel work.
 
         Batching keeps each stage's code and data warm in the CPU caches (the rasteriser's
-        working set evicts everything else), which makes the whole ~1.4x faster here than
+        working set evicts everything else), which makes the whole ~1.1x faster here than
         interleaving the stages sample by sample.
         """
         cfg = self.config
         t = time.perf_counter()
-        jobs = []
-        for g in gs:
-            index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
-            view, T, scales = self.pose(index.object_index, index.pose_index)
-            scale = scales[index.scale_index]
-            points, normals = posed_surface(self.surface(index.object_index), T, scale)
-            center = kernels.footprint_centroid(
-                points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
-            )
-            window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
-            jobs.append([index, view, T, scale, points, normals, window, None])
+        jobs = [self._plan(g) for g in gs]
         t = self._tick("pose", t)
         for job in jobs:
-            job[7] = self._render_depth(job[0].object_index, job[2], job[3], job[6])
+            job.depth = self._render_depth(job)
         t = self._tick("render", t)
         recrop = []
-        for k, job in enumerate(jobs):
-            measured, on_border, count = self._quantise_and_measure(job[7], job[6])
+        for job in jobs:
+            measured, on_border, count = self._quantise_and_measure(job)
             if count and not on_border:  # a clipped mask's centroid is not the object's
                 again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
-                shift = np.abs(again.box - job[6].box).max() * cfg.crop_size / job[6].w
+                shift = np.abs(again.box - job.window.box).max() * cfg.crop_size / job.window.w
                 if shift > RECROP_TOLERANCE_PX:
-                    job[6] = again
-                    recrop.append(k)
+                    job.window = again
+                    recrop.append(job)
         t = self._tick("measure", t)
-        for k in recrop:
-            job = jobs[k]
-            job[7] = self._render_depth(job[0].object_index, job[2], job[3], job[6])
-            self._quantise_and_measure(job[7], job[6])
+        for job in recrop:
+            job.depth = self._render_depth(job)
+            self._quantise_and_measure(job)
         self.stats["recrops"] += len(recrop)
         t = self._tick("render", t)
-        crops = [finish_crop(job[6], self.K, job[7], job[7] > 0) for job in jobs]
+        crops = [finish_crop(job.window, self.K, job.depth, job.depth > 0) for job in jobs]
         t = self._tick("normals_vdnoc", t)
-        samples = []
-        for job, crop in zip(jobs, crops, strict=True):
-            visible = visible_points(job[4], job[5], crop, cfg.visibility_tolerance_m)
-            samples.append(RenderedSample(job[0], job[1], job[2], job[3], crop, visible))
+        samples = [
+            RenderedSample(
+                job.index,
+                job.view,
+                job.T_cam_obj,
+                job.scale,
+                crop,
+                visible_points(job.points, job.normals, crop, cfg.visibility_tolerance_m),
+            )
+            for job, crop in zip(jobs, crops, strict=True)
+        ]
         self._tick("visibility", t)
         self.stats["samples"] += len(samples)
         return samples
+
+    def _plan(self, g: int) -> _Job:
+        """Pose, scale, posed surface samples and the predicted crop window of sample ``g``."""
+        cfg = self.config
+        index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
+        view, T, scales = self.pose(index.object_index, index.pose_index)
+        scale = scales[index.scale_index]
+        points, normals = posed_surface(self.surface(index.object_index), T, scale)
+        center = kernels.footprint_centroid(
+            points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
+        )
+        window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
+        return _Job(index, view, T, scale, points, normals, window)
 
     def close(self) -> None:
         if self._views is not None:
