@@ -387,3 +387,23 @@ def pack_crop(depth: np.ndarray, normals: np.ndarray, resolution: float) -> np.n
                     )
                 k += 1
     return out
+
+
+@_jit
+def vdnoc_normalisation(
+    depth: np.ndarray, mask: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 1's centre (3,) and extent (3,) of the camera-frame points of ``mask & depth > 0``:
+    the same numbers as :func:`points_and_vdnoc`, in one pass without images."""
+    h, w = depth.shape
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(h):
+        for j in range(w):
+            if mask[i, j] and depth[i, j] > 0:
+                z = np.float64(depth[i, j])
+                p = ((j + 0.5 - cx) / fx * z, (i + 0.5 - cy) / fy * z, z)
+                for r in range(3):
+                    lo[r] = min(lo[r], p[r])
+                    hi[r] = max(hi[r], p[r])
+    return (hi + lo) / 2, np.maximum((hi - lo) / 2, 1e-6)

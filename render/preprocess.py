@@ -9,7 +9,7 @@ Frames and units: camera frame (OpenCV), metres; images HWC.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -26,7 +26,6 @@ class PreprocessError(ValueError):
     """Input that cannot become a network input; the message names the problem and the fix."""
 
 
-@dataclass(frozen=True)
 class Crop:
     """A preprocessed object crop (S = window.size).
 
@@ -38,21 +37,46 @@ class Crop:
         mask: (S, S) bool object pixels with valid depth.
         normals: (S, S, 3) float32 unit surface normals in the camera frame, facing the camera,
             0 outside ``mask``.
-        points: (S, S, 3) float64 camera-frame points of the pixels (metres), 0 outside ``mask``.
         vdnoc_center, vdnoc_extent: (3,) float64 normalisation of eq. 1 over the mask's points.
-        vdnoc: (S, S, 3) float32 VD-NOC of the crop, z flipped, 0 outside ``mask``.
+        points: (S, S, 3) float64 camera-frame points of the pixels (metres), 0 outside ``mask``
+            (computed on first use).
+        vdnoc: (S, S, 3) float32 VD-NOC of the crop, z flipped, 0 outside ``mask`` (computed on
+            first use; data generation stores depth, not these).
     """
 
-    window: CropWindow
-    K: np.ndarray
-    K_crop: np.ndarray
-    depth: np.ndarray
-    mask: np.ndarray
-    normals: np.ndarray
-    points: np.ndarray
-    vdnoc_center: np.ndarray
-    vdnoc_extent: np.ndarray
-    vdnoc: np.ndarray
+    def __init__(
+        self,
+        window: CropWindow,
+        K: np.ndarray,
+        depth: np.ndarray,
+        mask: np.ndarray,
+        normals: np.ndarray,
+        vdnoc_center: np.ndarray,
+        vdnoc_extent: np.ndarray,
+    ) -> None:
+        self.window = window
+        self.K = K
+        self.K_crop = window.K_crop(K)
+        self.depth = depth
+        self.mask = mask
+        self.normals = normals
+        self.vdnoc_center = vdnoc_center
+        self.vdnoc_extent = vdnoc_extent
+
+    @cached_property
+    def _points_and_vdnoc(self) -> tuple[np.ndarray, np.ndarray]:
+        points, vdnoc, _, _ = kernels.points_and_vdnoc(
+            self.depth, self.mask, *intrinsic_params(self.K_crop)
+        )
+        return points, vdnoc
+
+    @property
+    def points(self) -> np.ndarray:
+        return self._points_and_vdnoc[0]
+
+    @property
+    def vdnoc(self) -> np.ndarray:
+        return self._points_and_vdnoc[1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,21 +178,8 @@ def finish_crop(
             f"{MIN_MASK_PIXELS}): the mask is empty, tiny, or lies on missing depth"
         )
     normals = surface_normals(depth_crop, mask, K_crop)
-    points, vdnoc, center, extent = kernels.points_and_vdnoc(
-        depth_crop, mask, *intrinsic_params(K_crop)
-    )
-    return Crop(
-        window,
-        np.asarray(K, dtype=np.float64),
-        K_crop,
-        depth_crop,
-        mask,
-        normals,
-        points,
-        center,
-        extent,
-        vdnoc,
-    )
+    center, extent = kernels.vdnoc_normalisation(depth_crop, mask, *intrinsic_params(K_crop))
+    return Crop(window, np.asarray(K, dtype=np.float64), depth_crop, mask, normals, center, extent)
 
 
 def as_metres(depth: np.ndarray) -> np.ndarray:
