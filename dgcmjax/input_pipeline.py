@@ -1,0 +1,211 @@
+"""Training pairs from a rendered dataset: sampling, the VD-NOC target, online augmentation.
+
+Batch ``k`` is a pure function of (dataset, objects, seed, k): nothing but the step number needs
+restoring to resume mid-epoch. A batch holds ``positives`` positive pairs first, then
+``negatives`` negative pairs (the decoder runs on the first ``positives`` only).
+
+- Positive: two views of the same object sharing more than half of their visible surface
+  (render.pairs.is_positive_pair), found by rejection sampling among that object's views.
+- Negative: half of them another object's view, half a view of the same object sharing at most
+  half (falling back to another object when none is found quickly).
+- Target V_{i;e}: render.pairs.pair_target (canonical coordinates of i through e's pose, scale
+  and VD-NOC normalisation).
+- Augmentation (paper Table 1), independently per image: an occluder covering a fraction
+  U(0, 0.25) of the object's pixels (a half-plane cut from a random direction) zeroes the
+  normals and the VD-NOC there (for i: its normals and the target); Gaussian noise sigma 0.01 on
+  the network's inputs (normals, VD-NOC) on object pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from render.dataset import Dataset
+from render.pairs import is_positive_pair, pair_target
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    occlusion_max: float = 0.25  # occluded fraction U(0, occlusion_max) of the object's pixels
+    noise_sigma: float = 0.01  # Gaussian noise on normals and VD-NOC inputs
+
+
+@dataclasses.dataclass
+class PairBatch:
+    """Arrays of one batch (B = positives + negatives, P = positives, S = crop size)."""
+
+    normals_i: np.ndarray  # (B, S, S, 3) float32
+    normals_e: np.ndarray  # (B, S, S, 3) float32
+    vdnoc_e: np.ndarray  # (B, S, S, 3) float32
+    target: np.ndarray  # (P, S, S, 3) float32: V_{i;e}, 0 off i's (visible) object pixels
+    mask_i: np.ndarray  # (P, S, S) bool: i's visible object pixels
+    negative: np.ndarray  # (B,) float32: 0 positive, 1 negative
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return dataclasses.asdict(self)
+
+
+def occlusion_mask(mask: np.ndarray, rng: np.random.Generator, max_fraction: float) -> np.ndarray:
+    """(S, S) bool pixels of ``mask`` hidden by a straight-edged occluder.
+
+    The occluder is a half-plane from a random direction whose edge is placed so that it covers a
+    fraction U(0, max_fraction) of the object's pixels.
+    """
+    fraction = rng.uniform(0.0, max_fraction)
+    rows, cols = np.nonzero(mask)
+    hidden = np.zeros_like(mask)
+    count = round(fraction * len(rows))
+    if count == 0:
+        return hidden
+    angle = rng.uniform(0, 2 * np.pi)
+    along = cols * np.cos(angle) + rows * np.sin(angle)
+    order = np.argsort(-along, kind="stable")[:count]
+    hidden[rows[order], cols[order]] = True
+    return hidden
+
+
+class PairSampler:
+    """Deterministic pair batches over the views of ``objects`` in ``dataset``."""
+
+    def __init__(
+        self,
+        dataset: Dataset,
+        objects: Sequence[int],
+        positives: int,
+        negatives: int,
+        seed: int,
+        augment: AugmentConfig | None = AugmentConfig(),
+        max_tries: int = 32,
+    ) -> None:
+        self.ds = dataset
+        self.positives, self.negatives = positives, negatives
+        self.seed = seed
+        self.augment = augment
+        self.max_tries = max_tries
+        object_index = np.concatenate([s.meta["object_index"] for s in self._opened_shards()])
+        self.objects = sorted(int(k) for k in objects)
+        self.views = {k: np.flatnonzero(object_index == k) for k in self.objects}
+        empty = [k for k, v in self.views.items() if len(v) < 2]
+        if empty:
+            raise ValueError(f"objects {empty} have fewer than two views in {dataset.root}")
+
+    def _opened_shards(self):
+        for shard in self.ds.shards:
+            len(shard)  # opens it and loads its meta
+            yield shard
+
+    def _view(self, rng: np.random.Generator, k: int) -> int:
+        return int(rng.choice(self.views[k]))
+
+    def _positive(self, rng: np.random.Generator) -> tuple[dict, dict]:
+        while True:
+            k = self.objects[int(rng.integers(len(self.objects)))]
+            a = self.ds[self._view(rng, k)]
+            for _ in range(self.max_tries):
+                j = self._view(rng, k)
+                if j == a["sample_index"]:
+                    continue
+                b = self.ds[j]
+                if is_positive_pair(a, b):
+                    return a, b
+
+    def _negative(self, rng: np.random.Generator) -> tuple[dict, dict]:
+        k = self.objects[int(rng.integers(len(self.objects)))]
+        a = self.ds[self._view(rng, k)]
+        if rng.uniform() < 0.5:  # the same object from a view sharing too little
+            for _ in range(self.max_tries // 4):
+                b = self.ds[self._view(rng, k)]
+                if not is_positive_pair(a, b):
+                    return a, b
+        others = [o for o in self.objects if o != k] or [k]
+        b = self.ds[self._view(rng, others[int(rng.integers(len(others)))])]
+        if is_positive_pair(a, b):  # only one object and no negative view found
+            raise ValueError("cannot form a negative pair: train on at least two objects")
+        return a, b
+
+    def _augment(self, rng: np.random.Generator, mask: np.ndarray, *images: np.ndarray):
+        if self.augment is None:
+            return images
+        hidden = occlusion_mask(mask, rng, self.augment.occlusion_max)
+        out = []
+        for image in images:
+            image = np.where(hidden[..., None], 0.0, image).astype(np.float32)
+            out.append(image)
+        return out, mask & ~hidden
+
+    def _noise(self, rng: np.random.Generator, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        if self.augment is None or self.augment.noise_sigma == 0:
+            return image
+        noise = rng.normal(0.0, self.augment.noise_sigma, image.shape).astype(np.float32)
+        return image + noise * mask[..., None]
+
+    def batch(self, step: int) -> PairBatch:
+        rng = np.random.default_rng([self.seed, step])
+        pairs = [self._positive(rng) for _ in range(self.positives)]
+        pairs += [self._negative(rng) for _ in range(self.negatives)]
+        normals_i, normals_e, vdnoc_e, targets, masks = [], [], [], [], []
+        for n, (i, e) in enumerate(pairs):
+            target = pair_target(i, e) if n < self.positives else np.zeros_like(i["vdnoc"])
+            mask_i = i["mask"]
+            ni, ti = i["normals"], target
+            if self.augment is not None:
+                (ni, ti), mask_i = self._augment(rng, i["mask"], ni, ti)
+                (ne, ve), mask_e = self._augment(rng, e["mask"], e["normals"], e["vdnoc"])
+            else:
+                ne, ve, mask_e = e["normals"], e["vdnoc"], e["mask"]
+            normals_i.append(self._noise(rng, ni, mask_i))
+            normals_e.append(self._noise(rng, ne, mask_e))
+            vdnoc_e.append(self._noise(rng, ve, mask_e))
+            if n < self.positives:
+                targets.append(ti)
+                masks.append(mask_i)
+        S = self.ds.size
+        return PairBatch(
+            normals_i=np.stack(normals_i).astype(np.float32),
+            normals_e=np.stack(normals_e).astype(np.float32),
+            vdnoc_e=np.stack(vdnoc_e).astype(np.float32),
+            target=np.stack(targets).astype(np.float32)
+            if targets
+            else np.zeros((0, S, S, 3), np.float32),
+            mask_i=np.stack(masks) if masks else np.zeros((0, S, S), bool),
+            negative=np.array([0.0] * self.positives + [1.0] * self.negatives, np.float32),
+        )
+
+
+def prefetch(sampler: PairSampler, start: int, depth: int = 2) -> Iterator[tuple[int, PairBatch]]:
+    """Batches ``start, start + 1, ...`` made ahead in a background thread (numpy releases the
+    GIL for most of the work). Yields ``(step, batch)``."""
+    out: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work() -> None:
+        step = start
+        while not stop.is_set():
+            try:
+                item = (step, sampler.batch(step))
+            except BaseException as err:  # surface errors in the consumer
+                out.put(err)
+                return
+            while not stop.is_set():
+                try:
+                    out.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            step += 1
+
+    thread = threading.Thread(target=work, daemon=True, name="pair-prefetch")
+    thread.start()
+    try:
+        while True:
+            item = out.get()
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()

@@ -1,0 +1,233 @@
+"""DGCM-Net in Flax NNX: geometry encoder, VD-NOC encoder and VD-NOC decoder (paper section III-B).
+
+Shapes for crop size S (a multiple of 32) and width multiplier w (1.0 = the paper):
+
+- Geometry encoder, input normals (B, S, S, 3): ResNet-50 through conv3_x (conv1 7x7/2, max-pool,
+  ``resnet_blocks`` bottlenecks per stage; ReLU and batch norm as in ResNet), giving
+  (B, S/8, S/8, 512w); then convs k = [3, 3, 2], f = [256, 256, 128] w, stride 2, LeakyReLU;
+  flatten; dense 256w, LeakyReLU; dense ``descriptor_dim``, tanh -> f (B, 256).
+- VD-NOC encoder, input VD-NOC (B, S, S, 3): convs k = [5, 3, 3, 3, 3],
+  f = [128, 256, 256, 256, 256] w, stride 2, LeakyReLU; flatten; dense ``descriptor_dim`` -> c.
+- Decoder, input [f_i, f_e, c_e]: dense 2048, LeakyReLU, reshaped to (S/32, S/32, .); five blocks
+  of (concatenate skips, transposed conv 5x5 / 2, conv 3x3), LeakyReLU; conv 3x3 to 3 channels,
+  tanh -> V (B, S, S, 3).
+
+Skips: at each resolution the decoder concatenates the first half of the channels of the layer of
+that resolution of the geometry encoder run on the *input* i (spatially aligned with the output)
+and of the VD-NOC encoder run on the *experience* e. The paper says "the encoders' intermediate
+layers" without naming which image's; this is the reading that keeps skips aligned with both
+sources.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Network shape. ``width`` scales every convolution and hidden dense layer."""
+
+    crop_size: int = 128  # S: input side in pixels, a multiple of 32
+    width: float = 1.0  # channel multiplier (1.0 = the paper's network)
+    resnet_blocks: tuple[int, int] = (3, 4)  # bottlenecks in conv2_x, conv3_x (ResNet-50)
+    descriptor_dim: int = 256  # f and c
+    decoder_features: tuple[int, ...] = (256, 128, 64, 64, 32)  # per decoder block (x width)
+    leaky_slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.crop_size % 32:
+            raise ValueError(f"crop_size must be a multiple of 32, got {self.crop_size}")
+        if len(self.decoder_features) != 5:
+            raise ValueError("decoder_features needs one entry per decoder block (5)")
+
+    def channels(self, base: int) -> int:
+        return max(8, round(base * self.width))
+
+
+def leaky(x: Array, slope: float) -> Array:
+    return jax.nn.leaky_relu(x, slope)
+
+
+def half(x: Array) -> Array:
+    """The first half of the channels (the paper's skip connections)."""
+    return x[..., : x.shape[-1] // 2]
+
+
+class Bottleneck(nnx.Module):
+    """ResNet bottleneck: 1x1 -> 3x3 (stride) -> 1x1 (x4), batch norm, projection shortcut."""
+
+    def __init__(self, cin: int, mid: int, stride: int, *, rngs: nnx.Rngs) -> None:
+        cout = 4 * mid
+        self.conv1 = nnx.Conv(cin, mid, (1, 1), use_bias=False, rngs=rngs)
+        self.bn1 = nnx.BatchNorm(mid, rngs=rngs)
+        self.conv2 = nnx.Conv(mid, mid, (3, 3), strides=stride, use_bias=False, rngs=rngs)
+        self.bn2 = nnx.BatchNorm(mid, rngs=rngs)
+        self.conv3 = nnx.Conv(mid, cout, (1, 1), use_bias=False, rngs=rngs)
+        self.bn3 = nnx.BatchNorm(cout, scale_init=nnx.initializers.zeros, rngs=rngs)
+        self.project = nnx.data(None)
+        if stride != 1 or cin != cout:
+            self.project = nnx.Conv(cin, cout, (1, 1), strides=stride, use_bias=False, rngs=rngs)
+            self.bn_project = nnx.BatchNorm(cout, rngs=rngs)
+
+    def __call__(self, x: Array) -> Array:
+        y = jax.nn.relu(self.bn1(self.conv1(x)))
+        y = jax.nn.relu(self.bn2(self.conv2(y)))
+        y = self.bn3(self.conv3(y))
+        shortcut = x if self.project is None else self.bn_project(self.project(x))
+        return jax.nn.relu(y + shortcut)
+
+
+class GeometryEncoder(nnx.Module):
+    """Normals (B, S, S, 3) -> descriptor f (B, D) and skips at S/2, S/4, S/8, S/16, S/32."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs) -> None:
+        c = cfg.channels
+        self.cfg = cfg
+        self.stem = nnx.Conv(3, c(64), (7, 7), strides=2, use_bias=False, rngs=rngs)
+        self.stem_bn = nnx.BatchNorm(c(64), rngs=rngs)
+        stages = []
+        cin = c(64)
+        for stage, (mid, blocks) in enumerate(zip((c(64), c(128)), cfg.resnet_blocks, strict=True)):
+            for b in range(blocks):
+                stride = 2 if (stage == 1 and b == 0) else 1
+                stages.append(Bottleneck(cin, mid, stride, rngs=rngs))
+                cin = 4 * mid
+            stages.append(None)  # stage boundary (a skip is tapped here)
+        self.blocks = nnx.List([b for b in stages if b is not None])
+        self.stage_ends = tuple(
+            i - k for k, i in enumerate(i for i, b in enumerate(stages) if b is None)
+        )
+        self.head = nnx.List(
+            [
+                nnx.Conv(cin, c(256), (3, 3), strides=2, rngs=rngs),
+                nnx.Conv(c(256), c(256), (3, 3), strides=2, rngs=rngs),
+                nnx.Conv(c(256), c(128), (2, 2), strides=2, rngs=rngs),
+            ]
+        )
+        flat = c(128) * (cfg.crop_size // 64) ** 2
+        self.dense1 = nnx.Linear(flat, c(256), rngs=rngs)
+        self.dense2 = nnx.Linear(c(256), cfg.descriptor_dim, rngs=rngs)
+
+    def __call__(self, x: Array) -> tuple[Array, list[Array]]:
+        slope = self.cfg.leaky_slope
+        x = jax.nn.relu(self.stem_bn(self.stem(x)))
+        skips = [x]  # S/2
+        x = nnx.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if i + 1 in self.stage_ends:
+                skips.append(x)  # S/4 (conv2_x), S/8 (conv3_x)
+        for k, conv in enumerate(self.head):
+            x = leaky(conv(x), slope)
+            if k < 2:
+                skips.append(x)  # S/16, S/32
+        x = leaky(self.dense1(x.reshape(x.shape[0], -1)), slope)
+        return jnp.tanh(self.dense2(x)), skips
+
+
+class VdnocEncoder(nnx.Module):
+    """VD-NOC (B, S, S, 3) -> code c (B, D) and skips at S/2 ... S/32."""
+
+    KERNELS = (5, 3, 3, 3, 3)
+    FEATURES = (128, 256, 256, 256, 256)
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs) -> None:
+        self.cfg = cfg
+        convs = []
+        cin = 3
+        for k, f in zip(self.KERNELS, self.FEATURES, strict=True):
+            convs.append(nnx.Conv(cin, cfg.channels(f), (k, k), strides=2, rngs=rngs))
+            cin = cfg.channels(f)
+        self.convs = nnx.List(convs)
+        self.dense = nnx.Linear(cin * (cfg.crop_size // 32) ** 2, cfg.descriptor_dim, rngs=rngs)
+
+    def __call__(self, x: Array) -> tuple[Array, list[Array]]:
+        skips = []
+        for conv in self.convs:
+            x = leaky(conv(x), self.cfg.leaky_slope)
+            skips.append(x)
+        return leaky(self.dense(x.reshape(x.shape[0], -1)), self.cfg.leaky_slope), skips
+
+
+class Decoder(nnx.Module):
+    """[f_i, f_e, c_e] (B, 3D) and skips -> VD-NOC of i in e's frame (B, S, S, 3)."""
+
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        geometry_skip_channels: Sequence[int],
+        vdnoc_skip_channels: Sequence[int],
+        *,
+        rngs: nnx.Rngs,
+    ) -> None:
+        self.cfg = cfg
+        base = cfg.crop_size // 32
+        self.base_channels = 2048 // (base * base)
+        self.dense = nnx.Linear(3 * cfg.descriptor_dim, base * base * self.base_channels, rngs=rngs)
+        ups, convs = [], []
+        cin = self.base_channels
+        # Skips from coarse to fine: S/32, S/16, S/8, S/4, S/2.
+        for level, f in enumerate(cfg.decoder_features):
+            skip = geometry_skip_channels[4 - level] // 2 + vdnoc_skip_channels[4 - level] // 2
+            cout = cfg.channels(f)
+            ups.append(nnx.ConvTranspose(cin + skip, cout, (5, 5), strides=2, rngs=rngs))
+            convs.append(nnx.Conv(cout, cout, (3, 3), rngs=rngs))
+            cin = cout
+        self.ups = nnx.List(ups)
+        self.convs = nnx.List(convs)
+        self.out = nnx.Conv(cin, 3, (3, 3), rngs=rngs)
+
+    def __call__(
+        self, code: Array, geometry_skips: Sequence[Array], vdnoc_skips: Sequence[Array]
+    ) -> Array:
+        slope = self.cfg.leaky_slope
+        base = self.cfg.crop_size // 32
+        x = leaky(self.dense(code), slope).reshape(code.shape[0], base, base, self.base_channels)
+        for level, (up, conv) in enumerate(zip(self.ups, self.convs, strict=True)):
+            x = jnp.concatenate(
+                [x, half(geometry_skips[4 - level]), half(vdnoc_skips[4 - level])], axis=-1
+            )
+            x = leaky(conv(leaky(up(x), slope)), slope)
+        return jnp.tanh(self.out(x))
+
+
+class DGCMNet(nnx.Module):
+    """The whole network. ``encode`` gives descriptors; ``__call__`` a pair's VD-NOC."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs) -> None:
+        self.cfg = cfg
+        self.geometry = GeometryEncoder(cfg, rngs=rngs)
+        self.vdnoc = VdnocEncoder(cfg, rngs=rngs)
+        c = cfg.channels
+        geometry_channels = [c(64), 4 * c(64), 4 * c(128), c(256), c(256)]
+        vdnoc_channels = [cfg.channels(f) for f in VdnocEncoder.FEATURES]
+        self.decoder = Decoder(cfg, geometry_channels, vdnoc_channels, rngs=rngs)
+
+    def encode(self, normals: Array) -> Array:
+        """Descriptors f (B, D) of normals crops (B, S, S, 3)."""
+        return self.geometry(normals)[0]
+
+    def __call__(
+        self, normals_i: Array, normals_e: Array, vdnoc_e: Array, decode: int | None = None
+    ):
+        """Descriptors f_i, f_e (B, D) and the predicted V_{i;e} (P, S, S, 3) of the first
+        ``decode`` pairs (all when None; training decodes only its positive pairs).
+
+        Both images of every pair go through the geometry encoder as one batch (2B).
+        """
+        B = normals_i.shape[0]
+        P = B if decode is None else decode
+        f, skips = self.geometry(jnp.concatenate([normals_i, normals_e], axis=0))
+        f_i, f_e = f[:B], f[B:]
+        c_e, skips_e = self.vdnoc(vdnoc_e[:P])
+        code = jnp.concatenate([f_i[:P], f_e[:P], c_e], axis=-1)
+        v = self.decoder(code, [s[:P] for s in skips], skips_e)
+        return f_i, f_e, v

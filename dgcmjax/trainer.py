@@ -1,0 +1,247 @@
+"""The training loop behind ``train.py``: data, split, steps, checkpoints, logs, evaluation.
+
+A workdir holds ``config.json``, ``checkpoints/`` (orbax, the last ``keep_checkpoints``),
+``metrics.jsonl`` (one line per logged step) and ``tb/`` (tensorboardX events). Running again on
+the same workdir resumes from the latest checkpoint and follows the same trajectory as an
+uninterrupted run: batch k is a pure function of (seed, k) and the state is restored exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+from tqdm import tqdm
+
+from dgcmjax import training
+from dgcmjax.config import config_to_json, load_config
+from dgcmjax.input_pipeline import AugmentConfig, PairSampler, prefetch
+from dgcmjax.training import TrainingError
+from render.dataset import Dataset, open_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def dataset_dir(config: ml_collections.ConfigDict, workdir: Path) -> Path:
+    if config.data.dir:
+        path = Path(config.data.dir)
+        return path if path.is_absolute() else REPO / path
+    return workdir / "data"
+
+
+def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
+    """Open the run's dataset, generating it first (render.generate) when it is absent."""
+    from render.generate import generate
+
+    root = dataset_dir(config, workdir)
+    data_config = load_config(REPO / config.data.config, list(config.data.overrides))
+    if data_config.crop_size != config.model.crop_size:
+        raise TrainingError(
+            f"the data config renders {data_config.crop_size} px crops but the model takes "
+            f"{config.model.crop_size} px: set data.overrides ('--config.crop_size=...') or "
+            "model.crop_size to agree"
+        )
+    complete = (root / "manifest.json").is_file() and all(
+        (root / "shards" / f"{k:05d}.zip").is_file()
+        for k in range(json.loads((root / "manifest.json").read_text())["num_shards"])
+    )
+    if not complete:
+        print(f"generating the training data into {root} ({config.data.config})", flush=True)
+        generate(data_config, root)
+    return open_dataset(root)
+
+
+def split_objects(ds: Dataset, holdout_per_class: int) -> tuple[list[int], list[int]]:
+    """Train and held-out object indices: the last ``holdout_per_class`` instances of each class
+    (by object id) are held out, when the class has more than that many."""
+    by_class: dict[str, list[int]] = defaultdict(list)
+    for k, name in enumerate(ds.class_names):
+        by_class[name].append(k)
+    train, held = [], []
+    for members in by_class.values():
+        members = sorted(members, key=lambda k: ds.object_ids[k])
+        n = holdout_per_class if len(members) > holdout_per_class else 0
+        train += members[: len(members) - n]
+        held += members[len(members) - n :]
+    return sorted(train), sorted(held)
+
+
+def _image_grid(normals: np.ndarray, target: np.ndarray, pred: np.ndarray, mask: np.ndarray):
+    """(3, H, W) uint8: rows of [input normals | true V | predicted V] for a few pairs."""
+    rows = []
+    for n, t, p, m in zip(normals, target, pred, mask, strict=True):
+        tiles = [(x + 1) * 127.5 * m[..., None] for x in (n, t, p)]
+        rows.append(np.concatenate(tiles, axis=1))
+    grid = np.clip(np.concatenate(rows, axis=0), 0, 255).astype(np.uint8)
+    return grid.transpose(2, 0, 1)
+
+
+class Logger:
+    def __init__(self, workdir: Path) -> None:
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(str(workdir / "tb"))
+        self.jsonl = open(workdir / "metrics.jsonl", "a")  # noqa: SIM115
+
+    def scalars(self, step: int, values: dict[str, float], prefix: str = "") -> None:
+        for key, value in values.items():
+            self.tb.add_scalar(f"{prefix}{key}", float(value), step)
+        row = {"step": step, **{f"{prefix}{k}": float(v) for k, v in values.items()}}
+        self.jsonl.write(json.dumps(row) + "\n")
+        self.jsonl.flush()
+
+    def close(self) -> None:
+        self.tb.close()
+        self.jsonl.close()
+
+
+def train(
+    config: ml_collections.ConfigDict,
+    workdir: str | os.PathLike,
+    num_devices: int | None = None,
+    show_progress: bool = True,
+) -> dict:
+    """Train (or resume) ``config`` in ``workdir``; returns the last logged metrics."""
+    workdir = Path(workdir).resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    training.check_workdir_config(workdir, config)
+    (workdir / "config.json").write_text(config_to_json(config))
+    ds = ensure_dataset(config, workdir)
+    train_objects, held_objects = split_objects(ds, config.holdout_per_class)
+    augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
+    sampler = PairSampler(
+        ds, train_objects, config.batch_positive, config.batch_negative, config.seed, augment
+    )
+    mesh = training.device_mesh(num_devices)
+    graphdef, eval_graphdef, state, optimizer = training.build(config)
+    step_fn = training.make_step(graphdef, optimizer, mesh)
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    state = jax.device_put(state, replicated)
+
+    manager = ocp.CheckpointManager(
+        workdir / "checkpoints",
+        options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True),
+    )
+    start = 0
+    if manager.latest_step() is not None:
+        start = int(manager.latest_step())
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        state = manager.restore(start, args=ocp.args.StandardRestore(abstract))
+        print(f"resumed {workdir} at step {start}", flush=True)
+    n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
+    print(
+        f"DGCM-Net {n_params / 1e6:.2f} M parameters, random initialisation (no ImageNet "
+        f"weights given), {mesh.devices.size} device(s), {len(train_objects)} training / "
+        f"{len(held_objects)} held-out objects",
+        flush=True,
+    )
+
+    logger = Logger(workdir)
+    eval_fn = training.make_eval(eval_graphdef)
+    encode_fn = training.make_encode(eval_graphdef)
+    held_sampler = (
+        PairSampler(
+            ds,
+            held_objects,
+            config.batch_positive,
+            config.batch_negative,
+            config.seed + 1,
+            augment=None,
+        )
+        if held_objects
+        else None
+    )
+    held_views = None
+    if held_objects:
+        rng = np.random.default_rng(config.seed + 2)
+        pool = np.concatenate([held_sampler.views[k] for k in held_objects])
+        picks = rng.choice(pool, size=min(config.retrieval_views, len(pool)), replace=False)
+        held_views = [ds[int(i)] for i in sorted(picks)]
+    pairs = config.batch_positive + config.batch_negative
+    timer = training.StepTimer()
+    last: dict = {}
+    bar = tqdm(
+        total=config.steps, initial=start, desc="train", unit="step", disable=not show_progress
+    )
+    try:
+        for step, batch in prefetch(sampler, start):
+            if step >= config.steps:
+                break
+            state, metrics = step_fn(state, training.shard_batch(batch.arrays(), mesh))
+            done = step + 1
+            if done % config.log_every == 0 or done == config.steps:
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                if not training.finite(metrics["loss"]):
+                    raise TrainingError(
+                        f"the loss became {metrics['loss']} at step {done}: training diverged; "
+                        f"the last good checkpoint (step {manager.latest_step()}) is kept. Lower "
+                        "config.lr or check the data"
+                    )
+                timer.tick(pairs * config.log_every)
+                metrics["pairs_per_s"] = timer.rate()
+                metrics["learning_rate"] = float(training.learning_rate(config)(done))
+                logger.scalars(done, metrics, "train/")
+                bar.set_postfix(loss=f"{metrics['loss']:.3f}")
+                last = metrics
+            if held_sampler is not None and (done % config.eval_every == 0 or done == config.steps):
+                last |= evaluate(
+                    config, state, held_sampler, held_views, eval_fn, encode_fn, logger, done
+                )
+            if done % config.checkpoint_every == 0 or done == config.steps:
+                manager.save(done, args=ocp.args.StandardSave(state))
+            bar.update(1)
+    finally:
+        bar.close()
+        manager.wait_until_finished()
+        manager.close()
+        logger.close()
+    return last
+
+
+def evaluate(config, state, sampler, views, eval_fn, encode_fn, logger: Logger, step: int) -> dict:
+    """Held-out metrics: VD-NOC error, pair distances, retrieval accuracy, and a picture."""
+    totals: dict[str, float] = defaultdict(float)
+    first = None
+    for k in range(config.eval_batches):
+        batch = sampler.batch(k)
+        arrays = {key: jax.numpy.asarray(v) for key, v in batch.arrays().items()}
+        metrics, pred = eval_fn(state["params"], state["batch_stats"], arrays)
+        for key, value in jax.device_get(metrics).items():
+            totals[key] += float(value) / config.eval_batches
+        if first is None:
+            first = (batch, np.asarray(pred))
+    normals = np.stack([v["normals"] for v in views])
+    descriptors = np.asarray(encode_fn(state["params"], state["batch_stats"], normals))
+    totals["retrieval_accuracy"] = training.retrieval_accuracy(descriptors, views)
+    logger.scalars(step, totals, "heldout/")
+    batch, pred = first
+    n = min(4, len(pred))
+    logger.tb.add_image(
+        "heldout/vdnoc_true_vs_predicted",
+        _image_grid(batch.normals_i[:n], batch.target[:n], pred[:n], batch.mask_i[:n]),
+        step,
+    )
+    return {f"heldout/{k}": v for k, v in totals.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dgcmjax.config import ConfigError, config_command_line
+
+    parser, rest, overrides = config_command_line("python train.py", __doc__, argv)
+    parser.add_argument("--workdir", required=True, help="run directory (resumed if it exists)")
+    args = parser.parse_args(rest)
+    try:
+        config = load_config(args.config, overrides)
+        summary = train(config, args.workdir)
+    except (ConfigError, TrainingError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=1))
+    return 0

@@ -1,0 +1,262 @@
+"""Training DGCM-Net: a pure, jitted, data-parallel step; orbax checkpoints; resumable runs.
+
+The state is a pytree ``{"params", "batch_stats", "opt_state", "step"}``; the step is a pure
+function ``(state, batch) -> (state, metrics)`` under ``jax.jit`` with the state donated. Data
+parallelism: the batch is sharded over a 1-D device mesh ``("data",)`` and the state replicated,
+so XLA inserts the gradient all-reduce (and batch norm sees the global batch: any device count
+computes the same step). :func:`make_sharded_step` runs the same loss under ``jax.shard_map``
+with an explicit ``lax.pmean`` over the named axis, the pmap-style formulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from dgcmjax import losses
+from dgcmjax.model import DGCMNet, ModelConfig
+
+State = dict[str, Any]
+Batch = dict[str, jax.Array]
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot go on (diverged, mismatched checkpoint, bad batch); says why."""
+
+
+def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
+    m = config.model
+    return ModelConfig(
+        crop_size=m.crop_size,
+        width=m.width,
+        resnet_blocks=tuple(m.resnet_blocks),
+        descriptor_dim=m.descriptor_dim,
+        decoder_features=tuple(m.decoder_features),
+    )
+
+
+def learning_rate(config: ml_collections.ConfigDict) -> optax.Schedule:
+    """``lr`` divided by ``lr_decay_factor`` every ``lr_decay_steps`` steps (paper: 10, 5 epochs)."""
+    boundaries = {
+        k * config.lr_decay_steps: 1.0 / config.lr_decay_factor
+        for k in range(1, max(1, config.steps // config.lr_decay_steps) + 1)
+    }
+    return optax.piecewise_constant_schedule(config.lr, boundaries)
+
+
+def build(
+    config: ml_collections.ConfigDict,
+) -> tuple[nnx.GraphDef, nnx.GraphDef, State, optax.GradientTransformation]:
+    """Train and eval graph definitions, the initial state and the optimizer."""
+    model = DGCMNet(model_config(config), rngs=nnx.Rngs(config.seed))
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    model.eval()
+    eval_graphdef, _, _ = nnx.split(model, nnx.Param, nnx.BatchStat)
+    optimizer = optax.adam(learning_rate(config))
+    state = {
+        "params": params,
+        "batch_stats": batch_stats,
+        "opt_state": optimizer.init(params),
+        "step": jnp.zeros((), jnp.int32),
+    }
+    return graphdef, eval_graphdef, state, optimizer
+
+
+def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch):
+    """Eq. 4 on a batch whose first ``target.shape[0]`` pairs are the positives."""
+    # Fresh variable containers at this trace level (batch norm updates its statistics).
+    batch_stats = jax.tree.map(lambda x: x, batch_stats)
+    model = nnx.merge(graphdef, params, batch_stats)
+    positives = batch["target"].shape[0]
+    f_i, f_e, v = model(batch["normals_i"], batch["normals_e"], batch["vdnoc_e"], decode=positives)
+    metric = losses.contrastive_loss(f_i, f_e, batch["negative"])
+    reconstruction = losses.reconstruction_loss(v, batch["target"], batch["mask_i"])
+    loss = losses.total_loss(metric, reconstruction)
+    d = losses.descriptor_distance(f_i, f_e)
+    neg = batch["negative"]
+    metrics = {
+        "loss": loss,
+        "loss_metric": metric,
+        "loss_3d": reconstruction,
+        "distance_positive": jnp.sum(d * (1 - neg)) / jnp.maximum(jnp.sum(1 - neg), 1),
+        "distance_negative": jnp.sum(d * neg) / jnp.maximum(jnp.sum(neg), 1),
+    }
+    return loss, (metrics, nnx.state(model, nnx.BatchStat))
+
+
+def _update(
+    graphdef, optimizer, state: State, batch: Batch, reduce: Callable[[Any], Any] = lambda x: x
+) -> tuple[State, dict]:
+    grad_fn = jax.value_and_grad(functools.partial(loss_and_metrics, graphdef), has_aux=True)
+    (_, (metrics, batch_stats)), grads = grad_fn(state["params"], state["batch_stats"], batch)
+    grads, metrics, batch_stats = reduce((grads, metrics, batch_stats))
+    updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
+    new = {
+        "params": optax.apply_updates(state["params"], updates),
+        "batch_stats": batch_stats,
+        "opt_state": opt_state,
+        "step": state["step"] + 1,
+    }
+    return new, metrics
+
+
+def make_step(
+    graphdef: nnx.GraphDef, optimizer: optax.GradientTransformation, mesh: jax.sharding.Mesh
+):
+    """The jitted data-parallel step ``(state, batch) -> (state, metrics)``; state donated."""
+    replicated = NamedSharding(mesh, P())
+    data = NamedSharding(mesh, P("data"))
+    return jax.jit(
+        functools.partial(_update, graphdef, optimizer),
+        in_shardings=(replicated, data),
+        out_shardings=(replicated, replicated),
+        donate_argnums=0,
+    )
+
+
+def make_sharded_step(
+    graphdef: nnx.GraphDef, optimizer: optax.GradientTransformation, mesh: jax.sharding.Mesh
+):
+    """The same update per device under ``jax.shard_map``: each device computes its shard's
+    gradients and ``lax.pmean`` averages them (and metrics and batch statistics) over ``data``.
+
+    Batch norm then normalises each device's shard with its own statistics, as ``pmap``
+    training without synchronised batch norm does; the jitted step (:func:`make_step`) uses the
+    global batch's.
+    """
+
+    def reduce(tree):
+        return jax.lax.pmean(tree, "data")
+
+    per_device = functools.partial(_update, graphdef, optimizer, reduce=reduce)
+    mapped = jax.shard_map(
+        per_device, mesh=mesh, in_specs=(P(), P("data")), out_specs=(P(), P()), check_vma=False
+    )
+    return jax.jit(mapped, donate_argnums=0)
+
+
+def device_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
+    devices = jax.devices()[: num_devices or len(jax.devices())]
+    return jax.sharding.Mesh(np.array(devices), ("data",))
+
+
+def shard_batch(batch: dict[str, np.ndarray], mesh: jax.sharding.Mesh) -> Batch:
+    """Put a host batch on the mesh, split along its first axis; the split must be even."""
+    n = mesh.devices.size
+    for key, value in batch.items():
+        if value.shape[0] % n:
+            raise TrainingError(
+                f"batch field {key!r} has {value.shape[0]} rows, which do not divide over {n} "
+                "devices: choose positives and negatives (config.batch_positive, "
+                "config.batch_negative) that are multiples of the device count"
+            )
+    sharding = NamedSharding(mesh, P("data"))
+    return {k: jax.device_put(v, sharding) for k, v in batch.items()}
+
+
+# -- checkpoints --------------------------------------------------------------------------------
+RESUMABLE_FIELDS = ("steps", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints")
+
+
+def config_fingerprint(config: ml_collections.ConfigDict) -> dict:
+    """The config without the fields a resumed run may change (how long, how often)."""
+    d = json.loads(json.dumps(config.to_dict(), default=list))
+    return {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS}
+
+
+def check_workdir_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    path = workdir / "config.json"
+    if not path.is_file():
+        return
+    old = json.loads(path.read_text())
+    new = config_fingerprint(config)
+    old_fp = {k: v for k, v in old.items() if k not in RESUMABLE_FIELDS}
+    if old_fp != new:
+        fields = sorted(k for k in set(old_fp) | set(new) if old_fp.get(k) != new.get(k))
+        raise TrainingError(
+            f"{workdir} holds checkpoints of another config (fields differ: {fields}); use a new "
+            "--workdir, or the config it was made with (only "
+            f"{', '.join(RESUMABLE_FIELDS)} may change on resume)"
+        )
+
+
+def finite(x: float) -> bool:
+    return math.isfinite(float(x))
+
+
+@dataclasses.dataclass
+class StepTimer:
+    pairs: int = 0
+    seconds: float = 0.0
+    _t: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def tick(self, pairs: int) -> None:
+        now = time.perf_counter()
+        self.seconds += now - self._t
+        self._t = now
+        self.pairs += pairs
+
+    def rate(self) -> float:
+        rate = self.pairs / self.seconds if self.seconds > 0 else 0.0
+        self.pairs, self.seconds = 0, 0.0
+        return rate
+
+
+# -- evaluation ---------------------------------------------------------------------------------
+def make_eval(eval_graphdef: nnx.GraphDef):
+    """Jitted ``(params, batch_stats, batch) -> (metrics, predicted V)`` with running averages."""
+
+    def evaluate(params, batch_stats, batch: Batch):
+        model = nnx.merge(eval_graphdef, params, batch_stats)
+        positives = batch["target"].shape[0]
+        f_i, f_e, v = model(
+            batch["normals_i"], batch["normals_e"], batch["vdnoc_e"], decode=positives
+        )
+        d = losses.descriptor_distance(f_i, f_e)
+        neg = batch["negative"]
+        mask = batch["mask_i"]
+        error = jnp.sum(jnp.abs(v - batch["target"]).mean(-1) * mask) / jnp.maximum(mask.sum(), 1)
+        metrics = {
+            "loss_metric": losses.contrastive_loss(f_i, f_e, neg),
+            "loss_3d": losses.reconstruction_loss(v, batch["target"], mask),
+            "vdnoc_error": error,  # mean |V - V_gt| over object pixels, VD-NOC units
+            "distance_positive": jnp.sum(d * (1 - neg)) / jnp.maximum(jnp.sum(1 - neg), 1),
+            "distance_negative": jnp.sum(d * neg) / jnp.maximum(jnp.sum(neg), 1),
+        }
+        return metrics, v
+
+    return jax.jit(evaluate)
+
+
+def make_encode(eval_graphdef: nnx.GraphDef):
+    def encode(params, batch_stats, normals):
+        return nnx.merge(eval_graphdef, params, batch_stats).encode(normals)
+
+    return jax.jit(encode)
+
+
+def retrieval_accuracy(descriptors: np.ndarray, views: list[dict]) -> float:
+    """Fraction of views whose nearest other view (descriptor distance) forms a positive pair."""
+    from render.pairs import is_positive_pair
+
+    d = np.linalg.norm(descriptors[:, None] - descriptors[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.argmin(axis=1)
+    return float(
+        np.mean([is_positive_pair(v, views[j]) for v, j in zip(views, nearest, strict=True)])
+    )
