@@ -1,8 +1,8 @@
 """Training pairs from a rendered dataset: sampling, the VD-NOC target, online augmentation.
 
 Batch ``k`` is a pure function of (dataset, objects, seed, k): nothing but the step number needs
-restoring to resume mid-epoch. A batch holds ``positives`` positive pairs first, then
-``negatives`` negative pairs (the decoder runs on the first ``positives`` only).
+restoring to resume mid-epoch. A batch holds ``positives`` positive pairs and ``negatives``
+negative pairs in separate arrays (the decoder runs on the positives only).
 
 - Positive: two views of the same object sharing more than half of their visible surface
   (render.pairs.is_positive_pair), found by rejection sampling among that object's views.
@@ -37,17 +37,24 @@ class AugmentConfig:
 
 @dataclasses.dataclass
 class PairBatch:
-    """Arrays of one batch (B = positives + negatives, P = positives, S = crop size)."""
+    """Arrays of one batch: P positive pairs (i, e) and N negative pairs, S = crop size.
 
-    normals_i: np.ndarray  # (B, S, S, 3) float32
-    normals_e: np.ndarray  # (B, S, S, 3) float32
-    vdnoc_e: np.ndarray  # (B, S, S, 3) float32
+    Positives and negatives are kept apart so that each can be split evenly over devices and
+    every device decodes just its positives.
+    """
+
+    normals_i: np.ndarray  # (P, S, S, 3) float32
+    normals_e: np.ndarray  # (P, S, S, 3) float32
+    vdnoc_e: np.ndarray  # (P, S, S, 3) float32
     target: np.ndarray  # (P, S, S, 3) float32: V_{i;e}, 0 off i's (visible) object pixels
     mask_i: np.ndarray  # (P, S, S) bool: i's visible object pixels
-    negative: np.ndarray  # (B,) float32: 0 positive, 1 negative
+    negative_i: np.ndarray  # (N, S, S, 3) float32 normals
+    negative_e: np.ndarray  # (N, S, S, 3) float32 normals
+    sources: np.ndarray  # (P + N, 2) int64 dataset indices of (i, e); host-side only
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return dataclasses.asdict(self)
+        """The arrays the training step takes."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "sources"}
 
 
 def occlusion_mask(mask: np.ndarray, rng: np.random.Generator, max_fraction: float) -> np.ndarray:
@@ -128,52 +135,59 @@ class PairSampler:
             raise ValueError("cannot form a negative pair: train on at least two objects")
         return a, b
 
-    def _augment(self, rng: np.random.Generator, mask: np.ndarray, *images: np.ndarray):
-        if self.augment is None:
-            return images
-        hidden = occlusion_mask(mask, rng, self.augment.occlusion_max)
-        out = []
-        for image in images:
-            image = np.where(hidden[..., None], 0.0, image).astype(np.float32)
-            out.append(image)
-        return out, mask & ~hidden
-
     def _noise(self, rng: np.random.Generator, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
         if self.augment is None or self.augment.noise_sigma == 0:
             return image
         noise = rng.normal(0.0, self.augment.noise_sigma, image.shape).astype(np.float32)
         return image + noise * mask[..., None]
 
+    def _pair_images(self, rng: np.random.Generator, i: dict, e: dict, positive: bool):
+        """Augmented (normals_i, normals_e, vdnoc_e, target, visible mask of i)."""
+        target = pair_target(i, e) if positive else None
+        ni, mask_i = i["normals"], i["mask"]
+        ne, ve, mask_e = e["normals"], e["vdnoc"], e["mask"]
+        if self.augment is not None:
+            hidden = occlusion_mask(mask_i, rng, self.augment.occlusion_max)
+            ni = np.where(hidden[..., None], 0.0, ni)
+            if target is not None:
+                target = np.where(hidden[..., None], 0.0, target)
+            mask_i = mask_i & ~hidden
+            hidden = occlusion_mask(mask_e, rng, self.augment.occlusion_max)
+            ne = np.where(hidden[..., None], 0.0, ne)
+            ve = np.where(hidden[..., None], 0.0, ve)
+            mask_e = mask_e & ~hidden
+        return (
+            self._noise(rng, ni, mask_i),
+            self._noise(rng, ne, mask_e),
+            self._noise(rng, ve, mask_e),
+            target,
+            mask_i,
+        )
+
     def batch(self, step: int) -> PairBatch:
         rng = np.random.default_rng([self.seed, step])
-        pairs = [self._positive(rng) for _ in range(self.positives)]
-        pairs += [self._negative(rng) for _ in range(self.negatives)]
-        normals_i, normals_e, vdnoc_e, targets, masks = [], [], [], [], []
-        for n, (i, e) in enumerate(pairs):
-            target = pair_target(i, e) if n < self.positives else np.zeros_like(i["vdnoc"])
-            mask_i = i["mask"]
-            ni, ti = i["normals"], target
-            if self.augment is not None:
-                (ni, ti), mask_i = self._augment(rng, i["mask"], ni, ti)
-                (ne, ve), mask_e = self._augment(rng, e["mask"], e["normals"], e["vdnoc"])
-            else:
-                ne, ve, mask_e = e["normals"], e["vdnoc"], e["mask"]
-            normals_i.append(self._noise(rng, ni, mask_i))
-            normals_e.append(self._noise(rng, ne, mask_e))
-            vdnoc_e.append(self._noise(rng, ve, mask_e))
-            if n < self.positives:
-                targets.append(ti)
-                masks.append(mask_i)
+        positives = [self._positive(rng) for _ in range(self.positives)]
+        negatives = [self._negative(rng) for _ in range(self.negatives)]
+        pos = [self._pair_images(rng, i, e, True) for i, e in positives]
+        neg = [self._pair_images(rng, i, e, False) for i, e in negatives]
         S = self.ds.size
+
+        def stack(items, k, shape=(S, S, 3), dtype=np.float32):
+            if not items:
+                return np.zeros((0, *shape), dtype)
+            return np.stack([x[k] for x in items]).astype(dtype)
+
         return PairBatch(
-            normals_i=np.stack(normals_i).astype(np.float32),
-            normals_e=np.stack(normals_e).astype(np.float32),
-            vdnoc_e=np.stack(vdnoc_e).astype(np.float32),
-            target=np.stack(targets).astype(np.float32)
-            if targets
-            else np.zeros((0, S, S, 3), np.float32),
-            mask_i=np.stack(masks) if masks else np.zeros((0, S, S), bool),
-            negative=np.array([0.0] * self.positives + [1.0] * self.negatives, np.float32),
+            normals_i=stack(pos, 0),
+            normals_e=stack(pos, 1),
+            vdnoc_e=stack(pos, 2),
+            target=stack(pos, 3),
+            mask_i=stack(pos, 4, (S, S), bool),
+            negative_i=stack(neg, 0),
+            negative_e=stack(neg, 1),
+            sources=np.array(
+                [[i["sample_index"], e["sample_index"]] for i, e in positives + negatives]
+            ).reshape(-1, 2),
         )
 
 

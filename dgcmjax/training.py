@@ -77,18 +77,26 @@ def build(
     return graphdef, eval_graphdef, state, optimizer
 
 
+def forward(model: DGCMNet, batch: Batch):
+    """Descriptors of all pairs (positives first), negative labels, and V of the positives."""
+    positives = batch["target"].shape[0]
+    normals_i = jnp.concatenate([batch["normals_i"], batch["negative_i"]], axis=0)
+    normals_e = jnp.concatenate([batch["normals_e"], batch["negative_e"]], axis=0)
+    f_i, f_e, v = model(normals_i, normals_e, batch["vdnoc_e"], decode=positives)
+    negative = jnp.concatenate([jnp.zeros(positives), jnp.ones(batch["negative_i"].shape[0])])
+    return f_i, f_e, negative, v
+
+
 def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch):
-    """Eq. 4 on a batch whose first ``target.shape[0]`` pairs are the positives."""
+    """Eq. 4 on a batch (see dgcmjax.input_pipeline.PairBatch)."""
     # Fresh variable containers at this trace level (batch norm updates its statistics).
     batch_stats = jax.tree.map(lambda x: x, batch_stats)
     model = nnx.merge(graphdef, params, batch_stats)
-    positives = batch["target"].shape[0]
-    f_i, f_e, v = model(batch["normals_i"], batch["normals_e"], batch["vdnoc_e"], decode=positives)
-    metric = losses.contrastive_loss(f_i, f_e, batch["negative"])
+    f_i, f_e, neg, v = forward(model, batch)
+    metric = losses.contrastive_loss(f_i, f_e, neg)
     reconstruction = losses.reconstruction_loss(v, batch["target"], batch["mask_i"])
     loss = losses.total_loss(metric, reconstruction)
     d = losses.descriptor_distance(f_i, f_e)
-    neg = batch["negative"]
     metrics = {
         "loss": loss,
         "loss_metric": metric,
@@ -162,8 +170,9 @@ def shard_batch(batch: dict[str, np.ndarray], mesh: jax.sharding.Mesh) -> Batch:
         if value.shape[0] % n:
             raise TrainingError(
                 f"batch field {key!r} has {value.shape[0]} rows, which do not divide over {n} "
-                "devices: choose positives and negatives (config.batch_positive, "
-                "config.batch_negative) that are multiples of the device count"
+                "devices: choose numbers of positive and of negative pairs "
+                "(config.batch_positive, config.batch_negative) that are each a multiple of the "
+                "device count"
             )
     sharding = NamedSharding(mesh, P("data"))
     return {k: jax.device_put(v, sharding) for k, v in batch.items()}
@@ -223,12 +232,8 @@ def make_eval(eval_graphdef: nnx.GraphDef):
 
     def evaluate(params, batch_stats, batch: Batch):
         model = nnx.merge(eval_graphdef, params, batch_stats)
-        positives = batch["target"].shape[0]
-        f_i, f_e, v = model(
-            batch["normals_i"], batch["normals_e"], batch["vdnoc_e"], decode=positives
-        )
+        f_i, f_e, neg, v = forward(model, batch)
         d = losses.descriptor_distance(f_i, f_e)
-        neg = batch["negative"]
         mask = batch["mask_i"]
         error = jnp.sum(jnp.abs(v - batch["target"]).mean(-1) * mask) / jnp.maximum(mask.sum(), 1)
         metrics = {

@@ -1,0 +1,205 @@
+"""Training: data-parallel equivalence, one compilation, resume, divergence, config checks, logs."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from dgcmjax.config import load_config
+from dgcmjax.trainer import ensure_dataset, train
+from dgcmjax.training import TrainingError
+from render.pairs import is_positive_pair
+
+SMOKE = REPO / "configs" / "train" / "smoke.py"
+
+
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train-data") / "data"
+    ensure_dataset(load_config(SMOKE, [f"--config.data.dir={root}"]), root.parent)
+    return root
+
+
+def smoke(data, *overrides):
+    return load_config(SMOKE, [f"--config.data.dir={data}", *overrides])
+
+
+def read_metrics(workdir):
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r for r in rows if "train/loss" in r}
+
+
+def test_pair_batches_are_deterministic_and_labelled_right(smoke_data):
+    from dgcmjax.input_pipeline import PairSampler
+    from render.dataset import open_dataset
+
+    ds = open_dataset(smoke_data)
+    sampler = PairSampler(ds, range(len(ds.object_ids)), 4, 4, seed=0)
+    a, b = sampler.batch(7), sampler.batch(7)
+    assert a.normals_i.shape[0] == a.target.shape[0] == 4 and a.negative_i.shape[0] == 4
+    for key, value in a.arrays().items():
+        np.testing.assert_array_equal(value, b.arrays()[key])
+    assert not np.array_equal(a.normals_i, sampler.batch(8).normals_i)
+    for n, (i, e) in enumerate(a.sources):
+        assert is_positive_pair(ds[int(i)], ds[int(e)]) == (n < 4)
+    # Occlusion hides at most a quarter of i's object and zeroes normals and target together.
+    for n in range(4):
+        full = ds[int(a.sources[n, 0])]["mask"]
+        kept = a.mask_i[n]
+        assert (kept <= full).all() and kept.sum() >= 0.75 * full.sum() - 1
+        assert (a.target[n][~kept] == 0).all() and (a.normals_i[n][full & ~kept] == 0).all()
+
+
+def test_resumed_run_follows_the_uninterrupted_trajectory(smoke_data, tmp_path):
+    straight = tmp_path / "straight"
+    train(
+        smoke(
+            smoke_data,
+            "--config.steps=12",
+            "--config.checkpoint_every=6",
+            "--config.log_every=2",
+            "--config.eval_every=6",
+        ),
+        straight,
+        show_progress=False,
+    )
+    resumed = tmp_path / "resumed"
+    train(
+        smoke(
+            smoke_data,
+            "--config.steps=6",
+            "--config.checkpoint_every=6",
+            "--config.log_every=2",
+            "--config.eval_every=6",
+        ),
+        resumed,
+        show_progress=False,
+    )
+    train(
+        smoke(
+            smoke_data,
+            "--config.steps=12",
+            "--config.checkpoint_every=6",
+            "--config.log_every=2",
+            "--config.eval_every=6",
+        ),
+        resumed,
+        show_progress=False,
+    )
+    a, b = read_metrics(straight), read_metrics(resumed)
+    assert sorted(a) == sorted(b) == [2, 4, 6, 8, 10, 12]
+    for step in a:
+        np.testing.assert_allclose(a[step]["train/loss"], b[step]["train/loss"], rtol=1e-5)
+    # The event files read back with TensorBoard's own reader.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(straight / "tb"), size_guidance={"images": 4}).Reload()
+    tags = events.Tags()
+    for tag in (
+        "train/loss",
+        "train/loss_metric",
+        "train/loss_3d",
+        "train/learning_rate",
+        "train/pairs_per_s",
+        "train/distance_positive",
+        "train/distance_negative",
+        "heldout/retrieval_accuracy",
+        "heldout/vdnoc_error",
+    ):
+        assert tag in tags["scalars"], tag
+    assert [e.step for e in events.Scalars("train/loss")] == [2, 4, 6, 8, 10, 12]
+    assert "heldout/vdnoc_true_vs_predicted" in tags["images"]
+
+
+def test_another_config_in_a_workdir_is_refused(smoke_data, tmp_path):
+    train(
+        smoke(smoke_data, "--config.steps=2", "--config.log_every=1"), tmp_path, show_progress=False
+    )
+    with pytest.raises(TrainingError, match="model"):
+        train(
+            smoke(smoke_data, "--config.steps=2", "--config.model.width=0.25"),
+            tmp_path,
+            show_progress=False,
+        )
+
+
+def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(smoke_data, tmp_path):
+    with pytest.raises(TrainingError, match="diverged"):
+        train(
+            smoke(
+                smoke_data,
+                "--config.steps=30",
+                "--config.log_every=1",
+                "--config.checkpoint_every=1",
+                "--config.lr=1e12",
+            ),
+            tmp_path,
+            show_progress=False,
+        )
+    steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps, "the last good checkpoint is kept"
+
+
+DEVICES_SCRIPT = r"""
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+import sys, json
+import jax, numpy as np
+from dgcmjax.config import load_config
+from dgcmjax import training
+from dgcmjax.input_pipeline import PairSampler
+from render.dataset import open_dataset
+cfg = load_config(sys.argv[1], ["--config.data.dir=" + sys.argv[2]])
+ds = open_dataset(sys.argv[2])
+sampler = PairSampler(ds, range(len(ds.object_ids)), 8, 8, seed=0)
+batches = [sampler.batch(k).arrays() for k in range(3)]
+results = {}
+for n in (1, 8):
+    mesh = training.device_mesh(n)
+    graphdef, _, state, optimizer = training.build(cfg)
+    step = training.make_step(graphdef, optimizer, mesh)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    for b in batches:
+        state, metrics = step(state, training.shard_batch(b, mesh))
+    results[n] = jax.device_get(state["params"])
+    compiles = step._cache_size()
+    print("compiles", n, compiles)
+    assert compiles == 1, compiles
+diff = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(results[1]), jax.tree.leaves(results[8])))
+scale = max(float(np.max(np.abs(a))) for a in jax.tree.leaves(results[1]))
+print("max_param_diff", diff, "max_param", scale)
+assert diff < 1e-4, diff
+# The shard_map (pmap-style) step with lax.pmean runs on 8 devices and keeps replicas equal.
+mesh = training.device_mesh(8)
+graphdef, _, state, optimizer = training.build(cfg)
+sharded = training.make_sharded_step(graphdef, optimizer, mesh)
+state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+for b in batches:
+    state, metrics = sharded(state, training.shard_batch(b, mesh))
+assert np.isfinite(float(metrics["loss"]))
+try:
+    training.shard_batch({"x": np.zeros((6, 2))}, mesh)
+except training.TrainingError as err:
+    assert "divide" in str(err)
+else:
+    raise AssertionError("an uneven batch must be refused")
+print("ok")
+"""
+
+
+def test_one_and_eight_devices_give_the_same_parameters(smoke_data):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    result = subprocess.run(
+        [sys.executable, "-c", DEVICES_SCRIPT, str(SMOKE), str(smoke_data)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "ok" in result.stdout
