@@ -1,10 +1,10 @@
-"""The quickstart's main job: a small dataset, its throughput, and a picture of it.
+"""The quickstart's main job: a small dataset, its throughput, a picture, a short training run.
 
     python quickstart.py [--out runs/quickstart]
 
 Generates configs/data/smoke.py's dataset (320 views of 8 procedural objects), benchmarks data
-generation on it, and writes a contact sheet. Later stages (training, grasp trials) join here as
-they land.
+generation on it, writes a contact sheet, and trains configs/train/smoke.py for a minute (it
+generates its own 64 px data). Later stages (grasp transfer, trials) join here as they land.
 """
 
 from __future__ import annotations
@@ -50,6 +50,14 @@ def main() -> int:
         print(f"  {key:24s} {report[key]:10.2f}")
     sheet = preview(out / "data", out / "preview.png")
     print(f"preview: {sheet}")
+    # Training: the smoke config (a tiny network, about a minute).
+    from dgcmjax.trainer import train
+
+    metrics = train(load_config(REPO / "configs" / "train" / "smoke.py"), out / "train")
+    print("smoke training, last step:")
+    for key, value in sorted(metrics.items()):
+        print(f"  {key:34s} {value:10.4f}")
+    print(f"tensorboard --logdir {out / 'train' / 'tb'}")
     return 0
 
 

@@ -52,6 +52,20 @@ class ModelConfig:
         return max(8, round(base * self.width))
 
 
+def conv(
+    cfg: ModelConfig,
+    cin: int,
+    cout: int,
+    kernel: int,
+    strides: int = 1,
+    *,
+    use_bias: bool = True,
+    rngs: nnx.Rngs,
+) -> nnx.Conv:
+    """A SAME-padded square convolution (one place to change how every convolution is made)."""
+    return nnx.Conv(cin, cout, (kernel, kernel), strides=strides, use_bias=use_bias, rngs=rngs)
+
+
 def leaky(x: Array, slope: float) -> Array:
     return jax.nn.leaky_relu(x, slope)
 
@@ -64,17 +78,19 @@ def half(x: Array) -> Array:
 class Bottleneck(nnx.Module):
     """ResNet bottleneck: 1x1 -> 3x3 (stride) -> 1x1 (x4), batch norm, projection shortcut."""
 
-    def __init__(self, cin: int, mid: int, stride: int, *, rngs: nnx.Rngs) -> None:
+    def __init__(
+        self, cfg: ModelConfig, cin: int, mid: int, stride: int, *, rngs: nnx.Rngs
+    ) -> None:
         cout = 4 * mid
-        self.conv1 = nnx.Conv(cin, mid, (1, 1), use_bias=False, rngs=rngs)
+        self.conv1 = conv(cfg, cin, mid, 1, use_bias=False, rngs=rngs)
         self.bn1 = nnx.BatchNorm(mid, rngs=rngs)
-        self.conv2 = nnx.Conv(mid, mid, (3, 3), strides=stride, use_bias=False, rngs=rngs)
+        self.conv2 = conv(cfg, mid, mid, 3, stride, use_bias=False, rngs=rngs)
         self.bn2 = nnx.BatchNorm(mid, rngs=rngs)
-        self.conv3 = nnx.Conv(mid, cout, (1, 1), use_bias=False, rngs=rngs)
+        self.conv3 = conv(cfg, mid, cout, 1, use_bias=False, rngs=rngs)
         self.bn3 = nnx.BatchNorm(cout, scale_init=nnx.initializers.zeros, rngs=rngs)
         self.project = nnx.data(None)
         if stride != 1 or cin != cout:
-            self.project = nnx.Conv(cin, cout, (1, 1), strides=stride, use_bias=False, rngs=rngs)
+            self.project = conv(cfg, cin, cout, 1, stride, use_bias=False, rngs=rngs)
             self.bn_project = nnx.BatchNorm(cout, rngs=rngs)
 
     def __call__(self, x: Array) -> Array:
@@ -91,14 +107,14 @@ class GeometryEncoder(nnx.Module):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs) -> None:
         c = cfg.channels
         self.cfg = cfg
-        self.stem = nnx.Conv(3, c(64), (7, 7), strides=2, use_bias=False, rngs=rngs)
+        self.stem = conv(cfg, 3, c(64), 7, 2, use_bias=False, rngs=rngs)
         self.stem_bn = nnx.BatchNorm(c(64), rngs=rngs)
         stages = []
         cin = c(64)
         for stage, (mid, blocks) in enumerate(zip((c(64), c(128)), cfg.resnet_blocks, strict=True)):
             for b in range(blocks):
                 stride = 2 if (stage == 1 and b == 0) else 1
-                stages.append(Bottleneck(cin, mid, stride, rngs=rngs))
+                stages.append(Bottleneck(cfg, cin, mid, stride, rngs=rngs))
                 cin = 4 * mid
             stages.append(None)  # stage boundary (a skip is tapped here)
         self.blocks = nnx.List([b for b in stages if b is not None])
@@ -107,9 +123,9 @@ class GeometryEncoder(nnx.Module):
         )
         self.head = nnx.List(
             [
-                nnx.Conv(cin, c(256), (3, 3), strides=2, rngs=rngs),
-                nnx.Conv(c(256), c(256), (3, 3), strides=2, rngs=rngs),
-                nnx.Conv(c(256), c(128), (2, 2), strides=2, rngs=rngs),
+                conv(cfg, cin, c(256), 3, 2, rngs=rngs),
+                conv(cfg, c(256), c(256), 3, 2, rngs=rngs),
+                conv(cfg, c(256), c(128), 2, 2, rngs=rngs),
             ]
         )
         flat = c(128) * (cfg.crop_size // 64) ** 2
@@ -144,7 +160,7 @@ class VdnocEncoder(nnx.Module):
         convs = []
         cin = 3
         for k, f in zip(self.KERNELS, self.FEATURES, strict=True):
-            convs.append(nnx.Conv(cin, cfg.channels(f), (k, k), strides=2, rngs=rngs))
+            convs.append(conv(cfg, cin, cfg.channels(f), k, 2, rngs=rngs))
             cin = cfg.channels(f)
         self.convs = nnx.List(convs)
         self.dense = nnx.Linear(cin * (cfg.crop_size // 32) ** 2, cfg.descriptor_dim, rngs=rngs)
@@ -179,11 +195,11 @@ class Decoder(nnx.Module):
             skip = geometry_skip_channels[4 - level] // 2 + vdnoc_skip_channels[4 - level] // 2
             cout = cfg.channels(f)
             ups.append(nnx.ConvTranspose(cin + skip, cout, (5, 5), strides=2, rngs=rngs))
-            convs.append(nnx.Conv(cout, cout, (3, 3), rngs=rngs))
+            convs.append(conv(cfg, cout, cout, 3, rngs=rngs))
             cin = cout
         self.ups = nnx.List(ups)
         self.convs = nnx.List(convs)
-        self.out = nnx.Conv(cin, 3, (3, 3), rngs=rngs)
+        self.out = conv(cfg, cin, 3, 3, rngs=rngs)
 
     def __call__(
         self, code: Array, geometry_skips: Sequence[Array], vdnoc_skips: Sequence[Array]

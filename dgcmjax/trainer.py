@@ -166,6 +166,7 @@ def train(
         held_views = [ds[int(i)] for i in sorted(picks)]
     pairs = config.batch_positive + config.batch_negative
     timer = training.StepTimer()
+    logged = start  # the step of the last log line
     last: dict = {}
     bar = tqdm(
         total=config.steps, initial=start, desc="train", unit="step", disable=not show_progress
@@ -184,7 +185,8 @@ def train(
                         f"the last good checkpoint (step {manager.latest_step()}) is kept. Lower "
                         "config.lr or check the data"
                     )
-                timer.tick(pairs * config.log_every)
+                timer.tick(pairs * (done - logged))
+                logged = done
                 metrics["pairs_per_s"] = timer.rate()
                 metrics["learning_rate"] = float(training.learning_rate(config)(done))
                 logger.scalars(done, metrics, "train/")

@@ -113,6 +113,24 @@ def test_resumed_run_follows_the_uninterrupted_trajectory(smoke_data, tmp_path):
         assert tag in tags["scalars"], tag
     assert [e.step for e in events.Scalars("train/loss")] == [2, 4, 6, 8, 10, 12]
     assert "heldout/vdnoc_true_vs_predicted" in tags["images"]
+    # Export: one npz with every weight of the final checkpoint and the network's config.
+    import orbax.checkpoint as ocp
+
+    from dgcmjax.export import export
+
+    path = export(straight, tmp_path / "model.npz")
+    with np.load(path) as z:
+        stored = {k: z[k] for k in z.files}
+    assert json.loads(str(stored["model_config"]))["crop_size"] == 64 and stored["step"] == 12
+    with ocp.CheckpointManager(straight / "checkpoints") as manager:
+        restored = manager.restore(12)
+    kernel = np.asarray(
+        restored["params"]["geometry"]["stem"]["kernel"]["value"]
+        if isinstance(restored["params"]["geometry"]["stem"]["kernel"], dict)
+        else restored["params"]["geometry"]["stem"]["kernel"]
+    )
+    np.testing.assert_array_equal(stored["params/geometry/stem/kernel"], kernel)
+    assert any(k.startswith("batch_stats/") for k in stored)
 
 
 def test_another_config_in_a_workdir_is_refused(smoke_data, tmp_path):

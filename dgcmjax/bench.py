@@ -1,0 +1,112 @@
+"""Training throughput, measured (a benchmark, not a test).
+
+    python -m dgcmjax.bench --config configs/train/small.py --json bench.json [--steps 10]
+
+Prints and writes ``pairs_per_s`` (jitted train steps, after compilation), ``step_flops`` (XLA's
+cost analysis of one step), ``achieved_gflops``, ``matmul_gflops`` (a 2048^3 float32 matmul in
+the same run), ``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair
+pipeline alone, one thread) and ``devices``. The config's dataset is generated first if absent.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dgcmjax import training
+from dgcmjax.config import config_command_line, load_config
+from dgcmjax.input_pipeline import AugmentConfig, PairSampler
+from dgcmjax.trainer import ensure_dataset, split_objects
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        out = f(a)
+    out.block_until_ready()
+    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
+
+
+def run(config, steps: int, workdir: Path) -> dict:
+    ds = ensure_dataset(config, workdir)
+    train_objects, _ = split_objects(ds, config.holdout_per_class)
+    sampler = PairSampler(
+        ds,
+        train_objects,
+        config.batch_positive,
+        config.batch_negative,
+        config.seed,
+        AugmentConfig(config.occlusion_max, config.noise_sigma),
+    )
+    pairs = config.batch_positive + config.batch_negative
+    t = time.perf_counter()
+    batches = [sampler.batch(k) for k in range(steps + 1)]
+    loader = pairs * len(batches) / (time.perf_counter() - t)
+    mesh = training.device_mesh()
+    graphdef, _, state, optimizer = training.build(config)
+    step = training.make_step(graphdef, optimizer, mesh)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    device_batches = [training.shard_batch(b.arrays(), mesh) for b in batches]
+    compiled = step.lower(state, device_batches[0]).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    flops = float(cost["flops"])
+    state, metrics = step(state, device_batches[0])  # warm
+    jax.block_until_ready(metrics)
+    t = time.perf_counter()
+    for b in device_batches[1:]:
+        state, metrics = step(state, b)
+    jax.block_until_ready(metrics)
+    seconds = (time.perf_counter() - t) / steps
+    achieved = flops / seconds / 1e9
+    peak = matmul_gflops()
+    return {
+        "config": {
+            "crop_size": config.model.crop_size,
+            "width": config.model.width,
+            "resnet_blocks": list(config.model.resnet_blocks),
+            "pairs_per_batch": pairs,
+        },
+        "devices": len(jax.devices()),
+        "device_kind": jax.devices()[0].device_kind,
+        "pairs_per_s": pairs / seconds,
+        "step_seconds": seconds,
+        "step_flops": flops,
+        "gflop_per_pair": flops / pairs / 1e9,
+        "achieved_gflops": achieved,
+        "matmul_gflops": peak,
+        "roofline_fraction": achieved / peak,
+        "loader_pairs_per_s": loader,
+        "loader_vs_step": loader / (pairs / seconds),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, rest, overrides = config_command_line("python -m dgcmjax.bench", __doc__, argv)
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--steps", type=int, default=10, help="timed steps after compilation")
+    parser.add_argument("--workdir", default=None, help="where <workdir>/data lives (temp)")
+    args = parser.parse_args(rest)
+    config = load_config(args.config, overrides)
+    workdir = Path(args.workdir or tempfile.mkdtemp(prefix="dgcm-bench-"))
+    report = run(config, args.steps, workdir)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    raise SystemExit(main(sys.argv[1:]))
