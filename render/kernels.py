@@ -308,10 +308,9 @@ def points_and_vdnoc(
         negated (nearer is positive).
     """
     h, w = depth.shape
+    center, extent = vdnoc_normalisation(depth, mask, fx, fy, cx, cy)
     points = np.zeros((h, w, 3), dtype=np.float64)
     vdnoc = np.zeros((h, w, 3), dtype=np.float32)
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
     for i in range(h):
         for j in range(w):
             if mask[i, j] and depth[i, j] > 0:
@@ -320,16 +319,8 @@ def points_and_vdnoc(
                 points[i, j, 1] = (i + 0.5 - cy) / fy * z
                 points[i, j, 2] = z
                 for r in range(3):
-                    lo[r] = min(lo[r], points[i, j, r])
-                    hi[r] = max(hi[r], points[i, j, r])
-    center = (hi + lo) / 2
-    extent = np.maximum((hi - lo) / 2, 1e-6)
-    for i in range(h):
-        for j in range(w):
-            if mask[i, j] and depth[i, j] > 0:
-                vdnoc[i, j, 0] = (points[i, j, 0] - center[0]) / extent[0]
-                vdnoc[i, j, 1] = (points[i, j, 1] - center[1]) / extent[1]
-                vdnoc[i, j, 2] = -(points[i, j, 2] - center[2]) / extent[2]
+                    v = (points[i, j, r] - center[r]) / extent[r]
+                    vdnoc[i, j, r] = -v if r == 2 else v
     return points, vdnoc, center, extent
 
 

@@ -55,41 +55,20 @@ def test_pair_batches_are_deterministic_and_labelled_right(smoke_data):
 
 
 def test_resumed_run_follows_the_uninterrupted_trajectory(smoke_data, tmp_path):
-    straight = tmp_path / "straight"
-    train(
-        smoke(
+    def run(workdir, steps):
+        config = smoke(
             smoke_data,
-            "--config.steps=12",
+            f"--config.steps={steps}",
             "--config.checkpoint_every=6",
             "--config.log_every=2",
             "--config.eval_every=6",
-        ),
-        straight,
-        show_progress=False,
-    )
-    resumed = tmp_path / "resumed"
-    train(
-        smoke(
-            smoke_data,
-            "--config.steps=6",
-            "--config.checkpoint_every=6",
-            "--config.log_every=2",
-            "--config.eval_every=6",
-        ),
-        resumed,
-        show_progress=False,
-    )
-    train(
-        smoke(
-            smoke_data,
-            "--config.steps=12",
-            "--config.checkpoint_every=6",
-            "--config.log_every=2",
-            "--config.eval_every=6",
-        ),
-        resumed,
-        show_progress=False,
-    )
+        )
+        train(config, workdir, show_progress=False)
+
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    run(straight, 12)
+    run(resumed, 6)  # stops at step 6 with a checkpoint...
+    run(resumed, 12)  # ...and the next call resumes from it
     a, b = read_metrics(straight), read_metrics(resumed)
     assert sorted(a) == sorted(b) == [2, 4, 6, 8, 10, 12]
     for step in a:
