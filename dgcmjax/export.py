@@ -60,7 +60,7 @@ def export(workdir: str | Path, out: str | Path, step: int | None = None) -> Pat
     import ml_collections
 
     config = ml_collections.ConfigDict(json.loads(config_path.read_text()))
-    _, _, state, _ = training.build(config)
+    _, _, state, _ = training.build(config, init_weights=False)
     with ocp.CheckpointManager(workdir / "checkpoints") as manager:
         step = manager.latest_step() if step is None else step
         if step is None:

@@ -136,10 +136,14 @@ def train(
         state = manager.restore(start, args=ocp.args.StandardRestore(abstract))
         print(f"resumed {workdir} at step {start}", flush=True)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
+    init = (
+        f"ResNet part initialised from ImageNet weights {config.imagenet_weights}"
+        if config.imagenet_weights
+        else "random initialisation (no ImageNet weights given)"
+    )
     print(
-        f"DGCM-Net {n_params / 1e6:.2f} M parameters, random initialisation (no ImageNet "
-        f"weights given), {mesh.devices.size} device(s), {len(train_objects)} training / "
-        f"{len(held_objects)} held-out objects",
+        f"DGCM-Net {n_params / 1e6:.2f} M parameters, {init}, {mesh.devices.size} device(s), "
+        f"{len(train_objects)} training / {len(held_objects)} held-out objects",
         flush=True,
     )
 

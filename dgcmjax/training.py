@@ -59,12 +59,20 @@ def learning_rate(config: ml_collections.ConfigDict) -> optax.Schedule:
     return optax.piecewise_constant_schedule(config.lr, boundaries)
 
 
-def build(
-    config: ml_collections.ConfigDict,
-) -> tuple[nnx.GraphDef, nnx.GraphDef, State, optax.GradientTransformation]:
-    """Train and eval graph definitions, the initial state and the optimizer."""
-    model = DGCMNet(model_config(config), rngs=nnx.Rngs(config.seed))
+def build(config: ml_collections.ConfigDict, init_weights: bool = True):
+    """Train and eval graph definitions, the initial state and the optimizer.
+
+    With ``init_weights`` and ``config.imagenet_weights`` set, the ResNet part starts from that
+    file (dgcmjax.imagenet); otherwise everything is randomly initialised from ``config.seed``.
+    """
+    cfg = model_config(config)
+    model = DGCMNet(cfg, rngs=nnx.Rngs(config.seed))
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    weights = config.get("imagenet_weights", "")
+    if init_weights and weights:
+        from dgcmjax import imagenet
+
+        imagenet.apply(params, batch_stats, imagenet.load(weights), cfg, source=weights)
     model.eval()
     eval_graphdef, _, _ = nnx.split(model, nnx.Param, nnx.BatchStat)
     optimizer = optax.adam(learning_rate(config))

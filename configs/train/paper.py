@@ -22,6 +22,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.model.resnet_blocks = (3, 4)  # ResNet-50's conv2_x, conv3_x
     c.model.descriptor_dim = 256
     c.model.decoder_features = (256, 128, 64, 64, 32)
+    # A local .npz of torchvision ResNet-50 weights (python -m dgcmjax.imagenet); "" = random.
+    c.imagenet_weights = ""
     c.batch_positive = 25
     c.batch_negative = 25
     c.lr = 1e-4
