@@ -20,6 +20,12 @@ _jit = numba.njit(cache=True, nogil=True, fastmath=False)
 
 
 @_jit
+def pixel_point(i: int, j: int, z: float, fx: float, fy: float, cx: float, cy: float):
+    """Camera-frame point (x, y, z) of pixel row ``i``, column ``j`` at depth ``z``."""
+    return (j + 0.5 - cx) / fx * z, (i + 0.5 - cy) / fy * z, z
+
+
+@_jit
 def mask_bbox(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
     """Rows [r0, r1) and columns [c0, c1) of the mask's bounding box grown by ``pad``."""
     h, w = mask.shape
@@ -164,34 +170,25 @@ def surface_normals(
 
 
 @_jit
-def masked_points(
+def masked_mean_point(
     depth: np.ndarray, mask: np.ndarray, fx: float, fy: float, cx: float, cy: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels of ``mask & depth > 0`` and their camera-frame points.
-
-    Returns:
-        rows (N,), cols (N,) int64 and points (N, 3) float64 in metres.
-    """
+):
+    """Mean camera-frame point (3,) of the pixels of ``mask & depth > 0``, whether any of them
+    touches the image border (then an object may extend beyond the image and the mean is
+    partial), and their count."""
     h, w = depth.shape
+    acc = np.zeros(3)
     n = 0
+    border = False
     for i in range(h):
         for j in range(w):
             if mask[i, j] and depth[i, j] > 0:
+                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
+                for r in range(3):
+                    acc[r] += p[r]
                 n += 1
-    rows = np.empty(n, dtype=np.int64)
-    cols = np.empty(n, dtype=np.int64)
-    points = np.empty((n, 3), dtype=np.float64)
-    k = 0
-    for i in range(h):
-        for j in range(w):
-            if mask[i, j] and depth[i, j] > 0:
-                z = np.float64(depth[i, j])
-                rows[k], cols[k] = i, j
-                points[k, 0] = (j + 0.5 - cx) / fx * z
-                points[k, 1] = (i + 0.5 - cy) / fy * z
-                points[k, 2] = z
-                k += 1
-    return rows, cols, points
+                border = border or i == 0 or j == 0 or i == h - 1 or j == w - 1
+    return acc / max(n, 1), border, n
 
 
 @_jit
@@ -314,12 +311,10 @@ def points_and_vdnoc(
     for i in range(h):
         for j in range(w):
             if mask[i, j] and depth[i, j] > 0:
-                z = np.float64(depth[i, j])
-                points[i, j, 0] = (j + 0.5 - cx) / fx * z
-                points[i, j, 1] = (i + 0.5 - cy) / fy * z
-                points[i, j, 2] = z
+                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
                 for r in range(3):
-                    v = (points[i, j, r] - center[r]) / extent[r]
+                    points[i, j, r] = p[r]
+                    v = (p[r] - center[r]) / extent[r]
                     vdnoc[i, j, r] = -v if r == 2 else v
     return points, vdnoc, center, extent
 
@@ -333,21 +328,11 @@ def quantise_and_measure(
     image border (then the object may extend beyond the image and the mean is partial), and
     their count."""
     h, w = depth.shape
-    acc = np.zeros(3)
-    n = 0
-    border = False
     for i in range(h):
         for j in range(w):
             if depth[i, j] > 0:
                 depth[i, j] = np.float32(max(round(depth[i, j] / step), 1) * step)
-            z = np.float64(depth[i, j])
-            if z > 0:
-                acc[0] += (j + 0.5 - cx) / fx * z
-                acc[1] += (i + 0.5 - cy) / fy * z
-                acc[2] += z
-                n += 1
-                border = border or i == 0 or j == 0 or i == h - 1 or j == w - 1
-    return acc / max(n, 1), border, n
+    return masked_mean_point(depth, depth > 0, fx, fy, cx, cy)
 
 
 @_jit
@@ -392,8 +377,7 @@ def vdnoc_normalisation(
     for i in range(h):
         for j in range(w):
             if mask[i, j] and depth[i, j] > 0:
-                z = np.float64(depth[i, j])
-                p = ((j + 0.5 - cx) / fx * z, (i + 0.5 - cy) / fy * z, z)
+                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
                 for r in range(3):
                     lo[r] = min(lo[r], p[r])
                     hi[r] = max(hi[r], p[r])

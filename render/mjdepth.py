@@ -1,4 +1,4 @@
-"""Off-screen MuJoCo depth and segmentation rendering with exact pinhole intrinsics.
+"""Off-screen MuJoCo depth rendering with exact pinhole intrinsics.
 
 A thin owner of one OpenGL context, one ``MjrContext`` and one ``MjvScene`` for a model, like
 ``mujoco.Renderer``, plus what data generation needs and ``mujoco.Renderer`` does not offer:
@@ -54,7 +54,7 @@ def _gl_context(width: int, height: int) -> mujoco.GLContext:
 
 
 class OffscreenRenderer:
-    """Depth and segmentation images of one model's cameras at a fixed size ``height x width``.
+    """Depth images of one model's cameras at a fixed size ``height x width``.
 
     Not thread-safe; one per process (the OpenGL context is bound to the creating thread).
     """
@@ -79,7 +79,6 @@ class OffscreenRenderer:
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._raw = np.empty((self.height, self.width), dtype=np.float32)
-        self._seg_rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
 
     # -- camera --------------------------------------------------------------------------------
     def set_intrinsics(self, camera_id: int, K: np.ndarray) -> None:
@@ -106,7 +105,7 @@ class OffscreenRenderer:
             mujoco.mjtCatBit.mjCAT_ALL,
             self._scene,
         )
-        # Flat id colours: no lighting work, and exact ids for segmentation.
+        # Flat id colours: no lighting work.
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
         self._gl.make_current()
@@ -128,22 +127,6 @@ class OffscreenRenderer:
         z[self._raw <= 0.0] = 0.0  # cleared to the far plane
         z[z >= far * 0.9999] = 0.0
         return np.flipud(z).copy()
-
-    def segmentation(
-        self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption | None = None
-    ) -> np.ndarray:
-        """(H, W) int32 geom id seen by each pixel; -1 where nothing is hit."""
-        self._draw(data, camera_id, option)
-        mujoco.mjr_readPixels(self._seg_rgb, None, self._rect, self._con)
-        rgb = self._seg_rgb.astype(np.int32)
-        seg_id = rgb[..., 0] + rgb[..., 1] * 256 + rgb[..., 2] * 65536 - 1
-        geom_of_segid = np.full(self._scene.ngeom + 1, -1, dtype=np.int32)
-        for i in range(self._scene.ngeom):
-            g = self._scene.geoms[i]
-            if g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
-                geom_of_segid[g.segid] = g.objid
-        seg = np.where(seg_id >= 0, geom_of_segid[np.clip(seg_id, 0, self._scene.ngeom)], -1)
-        return np.flipud(seg).astype(np.int32).copy()
 
     def close(self) -> None:
         if self._con is not None:

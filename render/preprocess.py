@@ -150,11 +150,12 @@ def intrinsic_params(K: np.ndarray) -> tuple[float, float, float, float]:
 
 def mask_centroid(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(3,) mean camera-frame point of the mask's pixels with valid depth (metres)."""
-    depth = np.ascontiguousarray(depth, dtype=np.float32)
-    _, _, points = kernels.masked_points(
-        depth, np.ascontiguousarray(mask, dtype=bool), *intrinsic_params(K)
+    mean, _, _ = kernels.masked_mean_point(
+        np.ascontiguousarray(depth, dtype=np.float32),
+        np.ascontiguousarray(mask, dtype=bool),
+        *intrinsic_params(K),
     )
-    return np.array([points[:, i].mean() for i in range(3)])
+    return mean
 
 
 # ---------------------------------------------------------------------------------------------
