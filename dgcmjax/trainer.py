@@ -25,6 +25,7 @@ from dgcmjax.config import config_to_json, load_config
 from dgcmjax.input_pipeline import AugmentConfig, PairSampler, prefetch
 from dgcmjax.training import TrainingError
 from render.dataset import Dataset, open_dataset
+from render.manifest import DatasetError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -48,14 +49,12 @@ def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
             f"{config.model.crop_size} px: set data.overrides ('--config.crop_size=...') or "
             "model.crop_size to agree"
         )
-    complete = (root / "manifest.json").is_file() and all(
-        (root / "shards" / f"{k:05d}.zip").is_file()
-        for k in range(json.loads((root / "manifest.json").read_text())["num_shards"])
-    )
-    if not complete:
+    try:
+        return open_dataset(root)
+    except DatasetError:  # absent or unfinished: generate (resumes an unfinished one)
         print(f"generating the training data into {root} ({config.data.config})", flush=True)
         generate(data_config, root)
-    return open_dataset(root)
+        return open_dataset(root)
 
 
 def split_objects(ds: Dataset, holdout_per_class: int) -> tuple[list[int], list[int]]:

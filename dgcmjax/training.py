@@ -95,24 +95,33 @@ def forward(model: DGCMNet, batch: Batch):
     return f_i, f_e, negative, v
 
 
-def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch):
-    """Eq. 4 on a batch (see dgcmjax.input_pipeline.PairBatch)."""
-    # Fresh variable containers at this trace level (batch norm updates its statistics).
-    batch_stats = jax.tree.map(lambda x: x, batch_stats)
-    model = nnx.merge(graphdef, params, batch_stats)
+def pair_metrics(model: DGCMNet, batch: Batch) -> tuple[dict, jax.Array]:
+    """Eq. 2-4 terms, VD-NOC error and mean pair distances of a batch, and the predicted V."""
     f_i, f_e, neg, v = forward(model, batch)
     metric = losses.contrastive_loss(f_i, f_e, neg)
-    reconstruction = losses.reconstruction_loss(v, batch["target"], batch["mask_i"])
-    loss = losses.total_loss(metric, reconstruction)
+    mask = batch["mask_i"]
+    reconstruction = losses.reconstruction_loss(v, batch["target"], mask)
     d = losses.descriptor_distance(f_i, f_e)
     metrics = {
-        "loss": loss,
+        "loss": losses.total_loss(metric, reconstruction),
         "loss_metric": metric,
         "loss_3d": reconstruction,
+        # mean |V - V_gt| over object pixels, VD-NOC units
+        "vdnoc_error": jnp.sum(jnp.abs(v - batch["target"]).mean(-1) * mask)
+        / jnp.maximum(mask.sum(), 1),
         "distance_positive": jnp.sum(d * (1 - neg)) / jnp.maximum(jnp.sum(1 - neg), 1),
         "distance_negative": jnp.sum(d * neg) / jnp.maximum(jnp.sum(neg), 1),
     }
-    return loss, (metrics, nnx.state(model, nnx.BatchStat))
+    return metrics, v
+
+
+def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch):
+    """Eq. 4 on a batch (see dgcmjax.input_pipeline.PairBatch), its metrics, new statistics."""
+    # Fresh variable containers at this trace level (batch norm updates its statistics).
+    batch_stats = jax.tree.map(lambda x: x, batch_stats)
+    model = nnx.merge(graphdef, params, batch_stats)
+    metrics, _ = pair_metrics(model, batch)
+    return metrics["loss"], (metrics, nnx.state(model, nnx.BatchStat))
 
 
 def _update(
@@ -239,19 +248,7 @@ def make_eval(eval_graphdef: nnx.GraphDef):
     """Jitted ``(params, batch_stats, batch) -> (metrics, predicted V)`` with running averages."""
 
     def evaluate(params, batch_stats, batch: Batch):
-        model = nnx.merge(eval_graphdef, params, batch_stats)
-        f_i, f_e, neg, v = forward(model, batch)
-        d = losses.descriptor_distance(f_i, f_e)
-        mask = batch["mask_i"]
-        error = jnp.sum(jnp.abs(v - batch["target"]).mean(-1) * mask) / jnp.maximum(mask.sum(), 1)
-        metrics = {
-            "loss_metric": losses.contrastive_loss(f_i, f_e, neg),
-            "loss_3d": losses.reconstruction_loss(v, batch["target"], mask),
-            "vdnoc_error": error,  # mean |V - V_gt| over object pixels, VD-NOC units
-            "distance_positive": jnp.sum(d * (1 - neg)) / jnp.maximum(jnp.sum(1 - neg), 1),
-            "distance_negative": jnp.sum(d * neg) / jnp.maximum(jnp.sum(neg), 1),
-        }
-        return metrics, v
+        return pair_metrics(nnx.merge(eval_graphdef, params, batch_stats), batch)
 
     return jax.jit(evaluate)
 
