@@ -2,7 +2,7 @@
 
     python -m dgcmjax.export --workdir runs/small --out model.npz [--step N]
 
-Layout: ``format`` (int), ``model_config`` (JSON text of dgcmjax.model.ModelConfig), ``step``,
+Layout: ``format`` (int), ``model_config`` (JSON text of dgcmjax.model_config.ModelConfig), ``step``,
 and one array per variable named ``params/<module path>`` or ``batch_stats/<module path>``
 (``/``-joined attribute names, e.g. ``params/geometry/stem/kernel``; convolution kernels are
 HWIO, dense kernels (in, out)). The numpy inference path reads exactly this.
@@ -11,7 +11,6 @@ HWIO, dense kernels (in, out)). The numpy inference path reads exactly this.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
 import json
 import sys
@@ -23,23 +22,40 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from dgcmjax import training
-from dgcmjax.model import ModelConfig
+from dgcmjax.model_config import ModelConfig
 
 FORMAT = 1
 
 
+def array_name(prefix: str, path) -> str:
+    """``prefix/<module path>`` of a pytree key path (``/``-joined attribute names and indices)."""
+    return f"{prefix}/" + "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+
 def flatten(tree, prefix: str) -> dict[str, np.ndarray]:
-    flat = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(nnx.to_pure_dict(tree))[0]:
-        name = "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-        flat[f"{prefix}/{name}"] = np.asarray(leaf)
-    return flat
+    """{name: array} of an nnx state, named by :func:`array_name`."""
+    paths = jax.tree_util.tree_flatten_with_path(nnx.to_pure_dict(tree))[0]
+    return {array_name(prefix, path): np.asarray(leaf) for path, leaf in paths}
+
+
+def restore_arrays(tree, arrays: dict[str, np.ndarray], prefix: str) -> None:
+    """Fill an nnx state ``tree`` in place from the arrays :func:`flatten` wrote (the inverse)."""
+    pure = nnx.to_pure_dict(tree)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(pure)
+    leaves = []
+    for path, leaf in paths:
+        name = array_name(prefix, path)
+        if name not in arrays or arrays[name].shape != leaf.shape:
+            found = arrays[name].shape if name in arrays else "nothing"
+            raise ValueError(f"{name}: the network needs {leaf.shape}, the file has {found}")
+        leaves.append(jax.numpy.asarray(arrays[name]))
+    nnx.replace_by_pure_dict(tree, jax.tree_util.tree_unflatten(treedef, leaves))
 
 
 def export_state(state: dict, model_config: ModelConfig, step: int) -> bytes:
     arrays = {
         "format": np.array(FORMAT),
-        "model_config": np.array(json.dumps(dataclasses.asdict(model_config))),
+        "model_config": np.array(model_config.to_json()),
         "step": np.array(step),
         **flatten(state["params"], "params"),
         **flatten(state["batch_stats"], "batch_stats"),

@@ -21,35 +21,15 @@ sources.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from dgcmjax.model_config import ModelConfig
+
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Network shape. ``width`` scales every convolution and hidden dense layer."""
-
-    crop_size: int = 128  # S: input side in pixels, a multiple of 32
-    width: float = 1.0  # channel multiplier (1.0 = the paper's network)
-    resnet_blocks: tuple[int, int] = (3, 4)  # bottlenecks in conv2_x, conv3_x (ResNet-50)
-    descriptor_dim: int = 256  # f and c
-    decoder_features: tuple[int, ...] = (256, 128, 64, 64, 32)  # per decoder block (x width)
-    leaky_slope: float = 0.2
-
-    def __post_init__(self) -> None:
-        if self.crop_size % 32:
-            raise ValueError(f"crop_size must be a multiple of 32, got {self.crop_size}")
-        if len(self.decoder_features) != 5:
-            raise ValueError("decoder_features needs one entry per decoder block (5)")
-
-    def channels(self, base: int) -> int:
-        return max(8, round(base * self.width))
 
 
 def conv(
@@ -204,13 +184,21 @@ class Decoder(nnx.Module):
     def __call__(
         self, code: Array, geometry_skips: Sequence[Array], vdnoc_skips: Sequence[Array]
     ) -> Array:
+        """V (B, S, S, 3) from the code (B, 3D) and the encoders' full skips (fine to coarse)."""
+        return self.from_halves(
+            code, [half(s) for s in geometry_skips], [half(s) for s in vdnoc_skips]
+        )
+
+    def from_halves(
+        self, code: Array, geometry_halves: Sequence[Array], vdnoc_halves: Sequence[Array]
+    ) -> Array:
+        """As ``__call__`` with the skips already cut to their first half of channels (what
+        an experience database caches)."""
         slope = self.cfg.leaky_slope
         base = self.cfg.crop_size // 32
         x = leaky(self.dense(code), slope).reshape(code.shape[0], base, base, self.base_channels)
         for level, (up, conv) in enumerate(zip(self.ups, self.convs, strict=True)):
-            x = jnp.concatenate(
-                [x, half(geometry_skips[4 - level]), half(vdnoc_skips[4 - level])], axis=-1
-            )
+            x = jnp.concatenate([x, geometry_halves[4 - level], vdnoc_halves[4 - level]], axis=-1)
             x = leaky(conv(leaky(up(x), slope)), slope)
         return jnp.tanh(self.out(x))
 

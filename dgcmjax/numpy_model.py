@@ -1,0 +1,332 @@
+"""DGCM-Net inference in pure numpy: loads an exported ``model.npz``, needs no JAX.
+
+The same network as :mod:`dgcmjax.model` in evaluation mode (batch norm with its running
+statistics, folded into the preceding convolution), written with im2col + BLAS matrix products.
+Shapes for crop size S, descriptor size D; images NHWC float32:
+
+- :meth:`NumpyDGCMNet.encode_geometry`: normals (B, S, S, 3) -> f (B, D) and the decoder's
+  geometry skips (half their channels) at S/2 ... S/32.
+- :meth:`NumpyDGCMNet.encode_vdnoc`: VD-NOC (B, S, S, 3) -> c (B, D) and its skips (half).
+- :meth:`NumpyDGCMNet.decode`: [f_i, f_e, c_e] (B, 3D) with the skips -> V_{i;e} (B, S, S, 3).
+
+Padding follows XLA's ``SAME`` exactly (for stride s and kernel k the total padding of an axis of
+n is ``max((ceil(n/s) - 1) s + k - n, 0)``, the smaller half first), and the transposed
+convolutions follow ``lax.conv_transpose`` (input dilated by the stride, kernel not flipped), so the
+outputs match the Flax model to float32 rounding (tests/test_inference.py).
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dgcmjax.model_config import ModelConfig
+
+EXPORT_FORMAT = 1  # the version of dgcmjax.export's layout this module reads
+BATCH_NORM_EPSILON = 1e-5  # flax.nnx.BatchNorm's default
+VDNOC_ENCODER_KERNELS = (5, 3, 3, 3, 3)  # dgcmjax.model.VdnocEncoder.KERNELS
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be loaded; the message names the file and the fix."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Layers
+# ---------------------------------------------------------------------------------------------
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """XLA's SAME padding (low, high) of one axis."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+@dataclass(frozen=True)
+class Conv:
+    """A SAME convolution (HWIO kernel, stride) with bias; batch norm already folded in."""
+
+    kernel: np.ndarray  # (k, k, Cin, Cout) float32
+    bias: np.ndarray  # (Cout,) float32
+    stride: int = 1
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """(B, H, W, Cin) -> (B, ceil(H/s), ceil(W/s), Cout)."""
+        k, _, cin, cout = self.kernel.shape
+        s = self.stride
+        B, H, W, _ = x.shape
+        if k == 1:
+            patches = x[:, ::s, ::s, :]
+            out_shape = patches.shape[:3]
+            y = patches.reshape(-1, cin) @ self.kernel.reshape(cin, cout)
+            return (y + self.bias).reshape(*out_shape, cout)
+        rows, cols = same_padding(H, k, s), same_padding(W, k, s)
+        padded = np.pad(x, ((0, 0), rows, cols, (0, 0)))
+        Ho, Wo = -(-H // s), -(-W // s)
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(1, 2))
+        # (B, Ho, Wo, Cin, k, k) -> (B, Ho, Wo, k, k, Cin) to match the HWIO kernel's order.
+        windows = windows[:, : (Ho - 1) * s + 1 : s, : (Wo - 1) * s + 1 : s]
+        patches = np.ascontiguousarray(windows.transpose(0, 1, 2, 4, 5, 3))
+        y = patches.reshape(B * Ho * Wo, k * k * cin) @ self.kernel.reshape(k * k * cin, cout)
+        return (y + self.bias).reshape(B, Ho, Wo, cout)
+
+
+@dataclass(frozen=True)
+class ConvTranspose:
+    """``lax.conv_transpose`` with SAME padding (HWIO kernel, not flipped) and bias."""
+
+    kernel: np.ndarray  # (k, k, Cin, Cout) float32
+    bias: np.ndarray  # (Cout,)
+    stride: int = 2
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """(B, H, W, Cin) -> (B, sH, sW, Cout).
+
+        The transposed convolution is a correlation of the stride-dilated input padded by
+        ``(pad_lo, pad_hi)``: output o sums ``x[m] @ kernel[a]`` over ``o = s m - a + pad_lo``.
+        Each kernel tap is one matrix product of the undilated input, scattered with stride s.
+        """
+        k, _, cin, cout = self.kernel.shape
+        s = self.stride
+        B, H, W, _ = x.shape
+        pad_lo = k - 1 if s > k - 1 else -(-(k + s - 2) // 2)
+        offset = k - 1 - pad_lo  # buffer index = o + offset >= 0
+        taps = x.reshape(-1, cin) @ self.kernel.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
+        taps = taps.reshape(B, H, W, k, k, cout)
+        buffer = np.zeros((B, s * (H - 1) + k, s * (W - 1) + k, cout), dtype=np.float32)
+        for a in range(k):
+            row = k - 1 - a
+            for c in range(k):
+                col = k - 1 - c
+                buffer[:, row : row + s * H : s, col : col + s * W : s] += taps[:, :, :, a, c]
+        out = buffer[:, offset : offset + s * H, offset : offset + s * W]
+        return out + self.bias
+
+
+def leaky(x: np.ndarray, slope: float) -> np.ndarray:
+    return np.where(x >= 0, x, x * np.float32(slope))
+
+
+def relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0)
+
+
+def max_pool_3x3_s2(x: np.ndarray) -> np.ndarray:
+    """SAME 3x3 max pool with stride 2 (padding counts as -inf)."""
+    B, H, W, C = x.shape
+    rows, cols = same_padding(H, 3, 2), same_padding(W, 3, 2)
+    padded = np.pad(x, ((0, 0), rows, cols, (0, 0)), constant_values=-np.inf)
+    Ho, Wo = -(-H // 2), -(-W // 2)
+    out = np.full((B, Ho, Wo, C), -np.inf, dtype=x.dtype)
+    for a in range(3):
+        for c in range(3):
+            np.maximum(out, padded[:, a : a + 2 * Ho : 2, c : c + 2 * Wo : 2], out=out)
+    return out
+
+
+def half(x: np.ndarray) -> np.ndarray:
+    """The first half of the channels (the decoder's skip connections)."""
+    return x[..., : x.shape[-1] // 2]
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------
+class _Weights:
+    """The arrays of an exported file by module path, with batch norm folding."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], path: Path) -> None:
+        self.arrays = arrays
+        self.path = path
+
+    def get(self, name: str) -> np.ndarray:
+        try:
+            return np.asarray(self.arrays[name], dtype=np.float32)
+        except KeyError:
+            raise ModelFileError(
+                f"{self.path} has no array {name!r}: it was not exported by dgcmjax.export from "
+                "this version of the network; export the run again"
+            ) from None
+
+    def conv(self, module: str, stride: int = 1, bn: str | None = None) -> Conv:
+        """The convolution at ``params/<module>``, with the batch norm ``bn`` folded in."""
+        kernel = self.get(f"params/{module}/kernel")
+        bias_name = f"params/{module}/bias"
+        bias = self.get(bias_name) if bias_name in self.arrays else np.zeros(kernel.shape[-1])
+        if bn is not None:
+            scale = self.get(f"params/{bn}/scale") / np.sqrt(
+                self.get(f"batch_stats/{bn}/var") + np.float32(BATCH_NORM_EPSILON)
+            )
+            bias = (
+                self.get(f"params/{bn}/bias") + (bias - self.get(f"batch_stats/{bn}/mean")) * scale
+            )
+            kernel = kernel * scale
+        return Conv(np.ascontiguousarray(kernel, np.float32), bias.astype(np.float32), stride)
+
+    def dense(self, module: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.get(f"params/{module}/kernel"), self.get(f"params/{module}/bias")
+
+
+def read_model_file(path: str | Path) -> tuple[ModelConfig, dict[str, np.ndarray], int]:
+    """(config, arrays, training step) of an exported ``model.npz``, with clear errors."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(
+            f"model file {path} does not exist: pass --model models/small.npz (bundled) or a file "
+            "written by `python -m dgcmjax.export`"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise ModelFileError(
+            f"{path} is not a readable model file ({error}); export it again with "
+            "`python -m dgcmjax.export`"
+        ) from None
+    if "format" not in arrays or "model_config" not in arrays:
+        raise ModelFileError(
+            f"{path} is not a dgcmjax model (no format / model_config entries); "
+            "export one with `python -m dgcmjax.export --workdir RUN --out model.npz`"
+        )
+    if int(arrays["format"]) != EXPORT_FORMAT:
+        raise ModelFileError(
+            f"{path} has export format {int(arrays['format'])}, this dgcmjax reads "
+            f"{EXPORT_FORMAT}: export it again with this version"
+        )
+    config = ModelConfig.from_json(str(arrays["model_config"]))
+    return config, arrays, int(arrays.get("step", -1))
+
+
+# ---------------------------------------------------------------------------------------------
+# The network
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Bottleneck:
+    """ResNet bottleneck with its batch norms folded: 1x1 -> 3x3 (stride) -> 1x1 + shortcut."""
+
+    conv1: Conv
+    conv2: Conv
+    conv3: Conv
+    project: Conv | None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        y = self.conv3(relu(self.conv2(relu(self.conv1(x)))))
+        return relu(y + (x if self.project is None else self.project(x)))
+
+
+class NumpyDGCMNet:
+    """The exported network in numpy (evaluation mode). See the module docstring for shapes.
+
+    Attributes:
+        config: the network's :class:`ModelConfig`.
+        step: the training step the weights come from (-1 when unknown).
+        path: the file it was loaded from.
+    """
+
+    backend = "numpy"
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.config, arrays, self.step = read_model_file(self.path)
+        w = _Weights(arrays, self.path)
+        cfg = self.config
+        self.stem = w.conv("geometry/stem", 2, bn="geometry/stem_bn")
+        self.blocks: list[Bottleneck] = []
+        first_of_stage = {0, cfg.resnet_blocks[0]}
+        for b in range(sum(cfg.resnet_blocks)):
+            m = f"geometry/blocks/{b}"
+            stride = 2 if b == cfg.resnet_blocks[0] else 1
+            project = None
+            if b in first_of_stage and f"params/{m}/project/kernel" in arrays:
+                project = w.conv(f"{m}/project", stride, bn=f"{m}/bn_project")
+            self.blocks.append(
+                Bottleneck(
+                    w.conv(f"{m}/conv1", 1, bn=f"{m}/bn1"),
+                    w.conv(f"{m}/conv2", stride, bn=f"{m}/bn2"),
+                    w.conv(f"{m}/conv3", 1, bn=f"{m}/bn3"),
+                    project,
+                )
+            )
+        self.stage_end = cfg.resnet_blocks[0]  # conv2_x ends after this many blocks
+        self.head = [w.conv(f"geometry/head/{k}", 2) for k in range(3)]
+        self.geometry_dense = [w.dense("geometry/dense1"), w.dense("geometry/dense2")]
+        self.vdnoc_convs = [w.conv(f"vdnoc/convs/{k}", 2) for k in range(5)]
+        self.vdnoc_dense = w.dense("vdnoc/dense")
+        self.decoder_dense = w.dense("decoder/dense")
+        self.ups = [
+            ConvTranspose(
+                w.get(f"params/decoder/ups/{k}/kernel"), w.get(f"params/decoder/ups/{k}/bias")
+            )
+            for k in range(5)
+        ]
+        self.decoder_convs = [w.conv(f"decoder/convs/{k}") for k in range(5)]
+        self.out = w.conv("decoder/out")
+
+    def _check(self, x: np.ndarray, name: str) -> np.ndarray:
+        S = self.config.crop_size
+        x = np.asarray(x, dtype=np.float32)
+        if x.ndim != 4 or x.shape[1:] != (S, S, 3):
+            raise ValueError(f"{name} must be (B, {S}, {S}, 3) for this model, got {x.shape}")
+        return x
+
+    def encode_geometry(self, normals: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Normals (B, S, S, 3) -> f (B, D) float32 and the geometry skips the decoder takes
+        (half their channels), fine to coarse: S/2, S/4, S/8, S/16, S/32."""
+        slope = self.config.leaky_slope
+        x = relu(self.stem(self._check(normals, "normals")))
+        skips = [x]
+        x = max_pool_3x3_s2(x)
+        for b, block in enumerate(self.blocks):
+            x = block(x)
+            if b + 1 in (self.stage_end, len(self.blocks)):
+                skips.append(x)
+        for k, conv in enumerate(self.head):
+            x = leaky(conv(x), slope)
+            if k < 2:
+                skips.append(x)
+        (k1, b1), (k2, b2) = self.geometry_dense
+        x = leaky(x.reshape(x.shape[0], -1) @ k1 + b1, slope)
+        return np.tanh(x @ k2 + b2), [np.ascontiguousarray(half(s)) for s in skips]
+
+    def encode(self, normals: np.ndarray) -> np.ndarray:
+        """Descriptors f (B, D) of normals crops (B, S, S, 3)."""
+        return self.encode_geometry(normals)[0]
+
+    def encode_vdnoc(self, vdnoc: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """VD-NOC (B, S, S, 3) -> c (B, D) float32 and its skips (half channels), S/2 ... S/32."""
+        slope = self.config.leaky_slope
+        x = self._check(vdnoc, "vdnoc")
+        skips = []
+        for conv in self.vdnoc_convs:
+            x = leaky(conv(x), slope)
+            skips.append(np.ascontiguousarray(half(x)))
+        kernel, bias = self.vdnoc_dense
+        return leaky(x.reshape(x.shape[0], -1) @ kernel + bias, slope), skips
+
+    def decode(
+        self,
+        f_i: np.ndarray,
+        f_e: np.ndarray,
+        c_e: np.ndarray,
+        geometry_skips: Sequence[np.ndarray],
+        vdnoc_skips: Sequence[np.ndarray],
+    ) -> np.ndarray:
+        """V_{i;e} (B, S, S, 3) in [-1, 1] from f_i, f_e, c_e (B, D) and the skips (half
+        channels, fine to coarse) of i's geometry encoder and e's VD-NOC encoder. Skips with a
+        batch of 1 are broadcast over B (one input against many experiences)."""
+        slope = self.config.leaky_slope
+        B = f_e.shape[0]
+        base = self.config.crop_size // 32
+        code = np.concatenate([np.broadcast_to(f_i, f_e.shape), f_e, c_e], axis=-1)
+        kernel, bias = self.decoder_dense
+        x = leaky(code.astype(np.float32) @ kernel + bias, slope).reshape(B, base, base, -1)
+        for level, (up, conv) in enumerate(zip(self.ups, self.decoder_convs, strict=True)):
+            g, v = geometry_skips[4 - level], vdnoc_skips[4 - level]
+            g = np.broadcast_to(g, (B, *g.shape[1:]))
+            v = np.broadcast_to(v, (B, *v.shape[1:]))
+            x = np.concatenate([x, g, v], axis=-1)
+            x = leaky(conv(leaky(up(x), slope)), slope)
+        return np.tanh(self.out(x))

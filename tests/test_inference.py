@@ -1,0 +1,156 @@
+"""The numpy inference path against the Flax model, and with JAX absent."""
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from dgcmjax import export
+from dgcmjax.inference import load_model
+from dgcmjax.model import DGCMNet
+from dgcmjax.model_config import ModelConfig
+from dgcmjax.numpy_model import ModelFileError, NumpyDGCMNet
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED = REPO / "models" / "small.npz"
+TOLERANCE = 1e-4  # max abs, float32 with a different summation order
+
+
+def random_model_file(tmp_path: Path, cfg: ModelConfig, seed: int = 0) -> Path:
+    """Export a randomly initialised network, with non-trivial batch-norm statistics."""
+    model = DGCMNet(cfg, rngs=nnx.Rngs(seed))
+    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    rng = np.random.default_rng(seed)
+    pure = nnx.to_pure_dict(stats)
+    for bn in export.flatten(stats, "batch_stats"):
+        parts = bn.split("/")[1:]
+        node = pure
+        for key in parts[:-1]:
+            node = node[int(key) if key.isdigit() else key]
+        shape = node[parts[-1]].shape
+        node[parts[-1]] = (
+            rng.uniform(0.5, 2.0, shape) if parts[-1] == "var" else rng.normal(0, 0.3, shape)
+        ).astype(np.float32)
+    nnx.replace_by_pure_dict(stats, pure)
+    path = tmp_path / "model.npz"
+    path.write_bytes(export.export_state({"params": params, "batch_stats": stats}, cfg, 7))
+    return path
+
+
+def assert_backends_agree(path: Path, normals: np.ndarray, vdnoc: np.ndarray) -> None:
+    ref, fast = load_model(path, "jax"), load_model(path, "numpy")
+    f_j, g_j = ref.encode_geometry(normals)
+    f_n, g_n = fast.encode_geometry(normals)
+    c_j, v_j = ref.encode_vdnoc(vdnoc)
+    c_n, v_n = fast.encode_vdnoc(vdnoc)
+    for a, b in [(f_j, f_n), (c_j, c_n), *zip(g_j, g_n, strict=True), *zip(v_j, v_n, strict=True)]:
+        assert a.shape == b.shape
+        np.testing.assert_allclose(b, a, atol=TOLERANCE, rtol=0)
+    # One input against every experience (broadcast skips), as retrieval decodes.
+    one = [s[:1] for s in g_j]
+    np.testing.assert_allclose(
+        fast.decode(f_n[:1], f_n, c_n, [s[:1] for s in g_n], v_n),
+        ref.decode(f_j[:1], f_j, c_j, one, v_j),
+        atol=TOLERANCE,
+        rtol=0,
+    )
+    # And against the training model's own forward pass.
+    model = DGCMNet(ref.config, rngs=nnx.Rngs(1))
+    graphdef, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    with np.load(path) as z:
+        arrays = dict(z)
+    export.restore_arrays(params, arrays, "params")
+    export.restore_arrays(stats, arrays, "batch_stats")
+    model = nnx.merge(graphdef, params, stats)
+    model.eval()
+    _, _, v = model(normals, normals[::-1], vdnoc)
+    f_e, g_e = fast.encode_geometry(normals[::-1])
+    del g_e
+    np.testing.assert_allclose(
+        fast.decode(f_n, f_e, c_n, g_n, v_n), np.asarray(v), atol=TOLERANCE, rtol=0
+    )
+
+
+def test_numpy_matches_flax_on_random_weights_and_inputs(tmp_path):
+    cfg = ModelConfig(crop_size=64, width=0.125, resnet_blocks=(2, 1))
+    path = random_model_file(tmp_path, cfg)
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=(3, 64, 64, 3)).astype(np.float32)
+    vdnoc = rng.uniform(-1, 1, (3, 64, 64, 3)).astype(np.float32)
+    assert_backends_agree(path, normals, vdnoc)
+
+
+def rendered_crops(size: int, count: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Normals and VD-NOC crops (count, size, size, 3) of rendered full-image views."""
+    from render.camera import HSR_HEAD
+    from render.objects import make_procedural
+    from render.poses import PoseSampler, pose_from_view
+    from render.preprocess import preprocess
+    from render.view_scene import ObjectViewRenderer
+
+    objects = [make_procedural(name, 0, seed=3) for name in ("mug", "bottle")]
+    renderer = ObjectViewRenderer(objects, HSR_HEAD.width, HSR_HEAD.height)
+    sampler, rng = PoseSampler(HSR_HEAD), np.random.default_rng(0)
+    normals, vdnoc = [], []
+    for k in range(count):
+        T = pose_from_view(sampler.view(rng, cylindrical=False), HSR_HEAD.K)
+        depth = renderer.depth(k % 2, T, sampler.scales(rng, False)[0], HSR_HEAD.K)
+        crop = preprocess(depth, depth > 0, HSR_HEAD.K, size=size)
+        normals.append(crop.normals)
+        vdnoc.append(crop.vdnoc)
+    renderer.close()
+    return np.stack(normals), np.stack(vdnoc).astype(np.float32)
+
+
+def test_numpy_matches_flax_for_the_bundled_model_on_rendered_views():
+    normals, vdnoc = rendered_crops(NumpyDGCMNet(BUNDLED).config.crop_size)
+    assert_backends_agree(BUNDLED, normals, vdnoc)
+
+
+def test_numpy_path_runs_with_jax_unimportable():
+    script = textwrap.dedent(
+        f"""
+        import sys
+        for name in ("jax", "jaxlib", "flax", "optax", "orbax"):
+            sys.modules[name] = None  # any import of these now raises ImportError
+        import numpy as np
+        from dgcmjax.inference import load_model
+        net = load_model({str(BUNDLED)!r})
+        S = net.config.crop_size
+        x = np.random.default_rng(0).normal(size=(2, S, S, 3)).astype(np.float32)
+        f, skips = net.encode_geometry(x)
+        c, vskips = net.encode_vdnoc(np.tanh(x))
+        v = net.decode(f[:1], f, c, [s[:1] for s in skips], vskips)
+        assert f.shape == (2, 256) and v.shape == (2, S, S, 3) and np.isfinite(v).all()
+        loaded = [m for m in sys.modules if m.split(".")[0] in ("jax", "flax") and sys.modules[m]]
+        assert not loaded, loaded
+        print("ok", type(net).__module__)
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["ok", "dgcmjax.numpy_model"]
+
+
+def test_model_file_errors_name_the_fix(tmp_path):
+    with pytest.raises(ModelFileError, match="does not exist"):
+        NumpyDGCMNet(tmp_path / "absent.npz")
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(BUNDLED.read_bytes()[:1000])
+    with pytest.raises(ModelFileError, match="dgcmjax.export"):
+        NumpyDGCMNet(broken)
+    other = tmp_path / "other.npz"
+    np.savez(other, weights=np.zeros(3))
+    with pytest.raises(ModelFileError, match="not a dgcmjax model"):
+        NumpyDGCMNet(other)
+    with pytest.raises(ValueError, match="unknown inference backend"):
+        load_model(BUNDLED, "torch")
+    net = NumpyDGCMNet(BUNDLED)
+    with pytest.raises(ValueError, match=r"\(B, 64, 64, 3\)"):
+        net.encode(np.zeros((1, 128, 128, 3), np.float32))
