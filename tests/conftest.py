@@ -13,6 +13,7 @@ from dgcmjax.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "data" / "smoke.py"
+BUNDLED_MODEL = REPO / "models" / "small.npz"
 
 
 def tiny_data_config(**overrides):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BUNDLED_MODEL as BUNDLED
 from flax import nnx
 
 from dgcmjax import export
@@ -16,7 +17,6 @@ from dgcmjax.model_config import ModelConfig
 from dgcmjax.numpy_model import ModelFileError, NumpyDGCMNet
 
 REPO = Path(__file__).resolve().parents[1]
-BUNDLED = REPO / "models" / "small.npz"
 TOLERANCE = 1e-4  # max abs, float32 with a different summation order
 
 

@@ -1,0 +1,325 @@
+"""Grasp transfer (paper section "Generating Grasp Proposals"): an experience's grasp onto a new view.
+
+For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e's VD-NOC):
+
+1. ROI of e: its object points inside the gripper's closing region at its grasp
+   (:func:`roi_mask`). ROI of i: the pixels whose V_{i;e} lies within ``theta_c`` (VD-NOC units)
+   of e's ROI VD-NOC values (nearest neighbour).
+2. Rotation: each pixel of i gives its 3D point in i's camera and, through e's VD-NOC
+   normalisation, the 3D point of e it corresponds to (metres); the rotation is the SVD
+   (Kabsch) solution on these correspondences, refitted without the worst 20 %. Two choices
+   differ from the paper, both measured (README, dgcmjax/offline.py): the SVD runs on metres,
+   each side de-normalised with its own view's eq. 1 (on the normalised values it is not a
+   rotation when the views' extents differ, since eq. 1 scales each axis separately), and on all
+   the object's correspondences rather than the ROI's (a top grasp's ROI is a thin strip whose
+   orientation is poorly fixed by noisy predictions: 0.94 against 1.0 accuracy with the bundled
+   model). ``TransferSettings(rotation_region='roi')`` restores the paper's.
+3. Translation: the difference of the mid-range centres ((max + min) / 2, as eq. 1) of the two
+   corresponding ROI point sets, in metres, after the rotation.
+4. ICP (Open3D, point-to-point) of e's ROI points onto i's object points, from that start. On a
+   rim or a cylinder the ROI slides freely about the symmetry axis and ICP then turns the grasp
+   (measured: accuracy 0.94 with, 1.0 without), so by default only the position ICP finds is
+   kept (``icp_mode='translation'``; ``'full'`` is the paper's).
+5. Stand-off: the grasp moves along its approach so that the first input surface inside its
+   closing footprint lies as far from the origin as e's did (e's finger depth is kept).
+6. Score ``exp(-||f_i - f_e||)``; width: e's, or i's measured extent + margin when wider,
+   rejected above the gripper's opening.
+
+Frames: camera frame (OpenCV), metres; poses (4, 4) ``T_cam_grasp``; gripper frame as DESIGN.md
+section 2 (z approach, x closing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from render.camera import backproject
+from render.objects import GRASP_MARGIN, MAX_GRASP_WIDTH
+from render.preprocess import from_vdnoc
+
+THETA_C = 0.3  # ROI correspondence threshold in VD-NOC units (paper)
+MIN_ROI_POINTS = 12  # fewer correspondences than this is no transfer
+
+
+@dataclass(frozen=True)
+class ClosingRegion:
+    """The space between the fingers, in the gripper frame (metres).
+
+    ``|x| <= width / 2 + slack`` (closing axis), ``|y| <= half_depth`` (across the pads) and
+    ``-reach <= z <= pad`` (along the approach: from the palm side of the fingers to their tips).
+    """
+
+    half_depth: float = 0.02
+    reach: float = 0.05
+    pad: float = 0.01
+    slack: float = 0.005
+
+
+REGION = ClosingRegion()
+
+
+def in_gripper(points: np.ndarray, T_cam_grasp: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame points -> (N, 3) gripper-frame points."""
+    return (points - T_cam_grasp[:3, 3]) @ T_cam_grasp[:3, :3]
+
+
+def in_closing_region(
+    local: np.ndarray, width: float, region: ClosingRegion = REGION
+) -> np.ndarray:
+    """(N,) bool: gripper-frame points (N, 3) between the fingers of a grasp of ``width``."""
+    return (
+        (np.abs(local[:, 0]) <= width / 2 + region.slack)
+        & (np.abs(local[:, 1]) <= region.half_depth)
+        & (local[:, 2] >= -region.reach)
+        & (local[:, 2] <= region.pad)
+    )
+
+
+def roi_mask(
+    points: np.ndarray,
+    mask: np.ndarray,
+    T_cam_grasp: np.ndarray,
+    width: float,
+    region: ClosingRegion = REGION,
+) -> np.ndarray:
+    """(S, S) bool ROI of a view: object pixels whose points (S, S, 3) lie in the closing region."""
+    roi = np.zeros(mask.shape, dtype=bool)
+    roi[mask] = in_closing_region(in_gripper(points[mask], T_cam_grasp), width, region)
+    return roi
+
+
+def surface_offset(
+    points: np.ndarray, T_cam_grasp: np.ndarray, width: float, region: ClosingRegion = REGION
+) -> float | None:
+    """Gripper-frame z of the first surface point (N, 3 camera-frame) in the grasp's footprint
+    (the closing region's x-y band, any z), or None when the footprint is empty."""
+    local = in_gripper(points, T_cam_grasp)
+    band = (np.abs(local[:, 0]) <= width / 2 + region.slack) & (
+        np.abs(local[:, 1]) <= region.half_depth
+    )
+    return float(local[band, 2].min()) if band.any() else None
+
+
+def view_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 camera-frame points of a crop's masked pixels with depth (metres)."""
+    keep = mask & (depth > 0)
+    return backproject(np.where(keep, depth, 0), K)[keep]
+
+
+def kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation R minimising ``sum ||R (s - s̄) - (t - t̄)||²`` over (N, 3) pairs."""
+    s = source - source.mean(axis=0)
+    t = target - target.mean(axis=0)
+    U, _, Vt = np.linalg.svd(s.T @ t)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+
+
+def trimmed_kabsch(
+    source: np.ndarray, target: np.ndarray, trim: float, rounds: int = 3
+) -> np.ndarray:
+    """Kabsch refitted ``rounds`` times on the pairs whose residual is below the
+    ``1 - trim`` quantile (robust to a fraction ``trim`` of wrong correspondences)."""
+    keep = np.ones(len(source), dtype=bool)
+    R = kabsch(source, target)
+    for _ in range(rounds if trim > 0 else 0):
+        s, t = source[keep], target[keep]
+        residual = np.linalg.norm(
+            (source - s.mean(axis=0)) @ R.T - (target - t.mean(axis=0)), axis=1
+        )
+        keep = residual <= np.quantile(residual, 1 - trim)
+        R = kabsch(source[keep], target[keep])
+    return R
+
+
+def midrange(points: np.ndarray) -> np.ndarray:
+    """(3,) ``(max + min) / 2`` per axis of (N, 3) points (eq. 1's centre)."""
+    return (points.max(axis=0) + points.min(axis=0)) / 2
+
+
+def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def icp(
+    source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: float
+) -> tuple[np.ndarray, float]:
+    """Point-to-point ICP (Open3D) of (N, 3) ``source`` onto (M, 3) ``target`` from ``init``.
+
+    Returns the (4, 4) refined transform and its fitness (fraction of matched source points).
+    """
+    import open3d as o3d
+
+    def cloud(points: np.ndarray):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+
+    result = o3d.pipelines.registration.registration_icp(
+        cloud(source),
+        cloud(target),
+        max_distance,
+        init,
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30),
+    )
+    return np.asarray(result.transformation), float(result.fitness)
+
+
+@dataclass
+class GraspProposal:
+    """A grasp for the input view.
+
+    Attributes:
+        T_cam_grasp: (4, 4) pose in the input's camera frame. width: opening in metres.
+        score: exp(-||f_i - f_e||) in (0, 1]. distance: ||f_i - f_e||.
+        experience_id: the database row it came from (None when unknown).
+        roi_input: (S, S) bool input pixels matched to the experience's ROI.
+        icp_fitness: fraction of the experience's ROI points ICP matched.
+    """
+
+    T_cam_grasp: np.ndarray
+    width: float
+    score: float
+    distance: float = 0.0
+    experience_id: int | None = None
+    roi_input: np.ndarray | None = field(default=None, repr=False)
+    icp_fitness: float = 0.0
+
+
+@dataclass(frozen=True)
+class TransferFailure:
+    """Why an experience gave no grasp (``reason``: 'no-roi', 'too-wide', 'no-surface')."""
+
+    reason: str
+    experience_id: int | None = None
+
+
+@dataclass(frozen=True)
+class TransferSettings:
+    """How grasps are carried over (defaults measured in dgcmjax/offline.py; README).
+
+    Attributes:
+        theta_c: ROI correspondence threshold, VD-NOC units (paper: 0.3).
+        rotation_region: 'object' fits the rotation on all the input's correspondences,
+            'roi' on the ROI's only (the paper).
+        trim: fraction of worst correspondences dropped while fitting the rotation (refitted
+            three times).
+        icp_mode: 'translation' keeps the correspondences' rotation and takes the position ICP
+            finds for the experience's ROI; 'full' takes ICP's whole transform (the paper);
+            'none' skips ICP.
+        icp_distance: ICP's correspondence distance, metres.
+        region: the gripper's closing region. max_width: the gripper's opening, metres.
+    """
+
+    theta_c: float = THETA_C
+    rotation_region: str = "object"
+    trim: float = 0.2
+    icp_mode: str = "translation"
+    icp_distance: float = 0.01
+    region: ClosingRegion = REGION
+    max_width: float = MAX_GRASP_WIDTH
+
+    def __post_init__(self) -> None:
+        if self.rotation_region not in ("object", "roi"):
+            raise ValueError(
+                f"rotation_region must be 'object' or 'roi', got {self.rotation_region!r}"
+            )
+        if self.icp_mode not in ("translation", "full", "none"):
+            raise ValueError(
+                f"icp_mode must be 'translation', 'full' or 'none', got {self.icp_mode!r}"
+            )
+
+
+DEFAULT_SETTINGS = TransferSettings()
+
+
+def align_experience(
+    object_points: np.ndarray,
+    values: np.ndarray,
+    matched: np.ndarray,
+    experience,
+    settings: TransferSettings,
+) -> tuple[np.ndarray, float]:
+    """(4, 4) ``T_input_experience`` and ICP fitness (steps 2-4 of the module docstring).
+
+    Args:
+        object_points: (N, 3) the input's object points (metres, camera frame).
+        values: (N, 3) V_{i;e} of those points. matched: (N,) bool the input's ROI.
+    """
+    e = experience
+    corresponding = from_vdnoc(values, e.vdnoc_center, e.vdnoc_extent)  # (N, 3) in e, metres
+    if settings.rotation_region == "object":
+        R = trimmed_kabsch(corresponding, object_points, settings.trim)
+    else:
+        R = trimmed_kabsch(corresponding[matched], object_points[matched], settings.trim)
+    t = midrange(object_points[matched]) - midrange(corresponding[matched] @ R.T)
+    T, fitness = rigid(R, t), 0.0
+    if settings.icp_mode == "none":
+        return T, fitness
+    experience_roi = view_points(e.depth_crop, e.mask & e.roi, e.K_crop)
+    refined, fitness = icp(experience_roi, object_points, T, settings.icp_distance)
+    if settings.icp_mode == "full":
+        return refined, fitness
+    centre = np.append(experience_roi.mean(axis=0), 1.0)
+    T[:3, 3] += (refined @ centre - T @ centre)[:3]
+    return T, fitness
+
+
+def transfer_grasp(
+    input_points: np.ndarray,
+    input_mask: np.ndarray,
+    predicted_vdnoc: np.ndarray,
+    experience,
+    distance: float,
+    settings: TransferSettings = DEFAULT_SETTINGS,
+) -> GraspProposal | TransferFailure:
+    """Carry ``experience``'s grasp onto the input view (module docstring, steps 1-6).
+
+    Args:
+        input_points: (S, S, 3) camera-frame points of the input crop (metres), 0 off the mask.
+        input_mask: (S, S) bool object pixels of the input crop.
+        predicted_vdnoc: (S, S, 3) V_{i;e} from the decoder (or the true one, for an oracle).
+        experience: a :class:`dgcmjax.experience.Experience`.
+        distance: ||f_i - f_e|| (the score is ``exp(-distance)``).
+    """
+    e, region = experience, settings.region
+    targets = e.vdnoc[e.roi]
+    if len(targets) < MIN_ROI_POINTS:
+        return TransferFailure("no-roi", e.id)
+    values = predicted_vdnoc[input_mask].astype(np.float64)
+    near, _ = cKDTree(targets).query(values, distance_upper_bound=settings.theta_c)
+    matched = np.isfinite(near)
+    if matched.sum() < MIN_ROI_POINTS:
+        return TransferFailure("no-roi", e.id)
+    object_points = input_points[input_mask]
+    T, fitness = align_experience(object_points, values, matched, e, settings)
+    grasp = T @ e.T_cam_grasp
+    offset_e = surface_offset(
+        view_points(e.depth_crop, e.mask, e.K_crop), e.T_cam_grasp, e.width, region
+    )
+    offset_i = surface_offset(object_points, grasp, e.width, region)
+    if offset_e is None or offset_i is None:
+        return TransferFailure("no-surface", e.id)
+    grasp[:3, 3] += (offset_i - offset_e) * grasp[:3, 2]
+    local = in_gripper(object_points, grasp)
+    between = in_closing_region(local, settings.max_width, region)
+    width = e.width
+    if between.any():
+        width = max(width, float(2 * np.abs(local[between, 0]).max() + GRASP_MARGIN))
+    if width > settings.max_width:
+        return TransferFailure("too-wide", e.id)
+    roi_input = np.zeros(input_mask.shape, dtype=bool)
+    roi_input[input_mask] = matched
+    return GraspProposal(
+        T_cam_grasp=grasp,
+        width=float(width),
+        score=float(np.exp(-distance)),
+        distance=float(distance),
+        experience_id=e.id,
+        roi_input=roi_input,
+        icp_fitness=fitness,
+    )

@@ -1,0 +1,189 @@
+"""Grasp transfer with an oracle decoder, rotated duplicates, clustering and fusion."""
+
+import numpy as np
+import pytest
+from conftest import BUNDLED_MODEL as BUNDLED
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from dgcmjax.clustering import (
+    cluster_grasps,
+    fuse_scores,
+    grasp_distance,
+    grasp_error,
+    grasp_is_correct,
+    mean_pose,
+)
+from dgcmjax.experience import ROTATIONS_DEG, build_group, roll_about, rolled_depth
+from dgcmjax.inference import load_model
+from dgcmjax.transfer import (
+    GraspProposal,
+    kabsch,
+    roi_mask,
+    transfer_grasp,
+    trimmed_kabsch,
+    view_points,
+)
+from render.camera import HSR_HEAD
+from render.objects import grasps_at_scale, make_procedural
+from render.poses import ViewParams, pose_from_view
+from render.preprocess import preprocess, to_vdnoc
+from render.view_scene import ObjectViewRenderer
+
+K = HSR_HEAD.K
+
+
+def pose(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+@pytest.fixture(scope="module")
+def mug_views():
+    """A mug (not symmetric: it has a handle) seen in two poses at two scales, its top grasp."""
+    mug = make_procedural("mug", 0, seed=3)
+    top = next(g for g in mug.grasps if g.kind == "top")
+    renderer = ObjectViewRenderer([mug], HSR_HEAD.width, HSR_HEAD.height)
+    views = []
+    for view, scale in [
+        (ViewParams(0.3, 0.5, 0.1, 1.2, (300, 250)), np.ones(3)),
+        (ViewParams(1.1, 0.3, -0.2, 1.4, (350, 220)), np.array([1.1, 1.1, 1.05])),
+    ]:
+        T = pose_from_view(view, K)
+        depth = renderer.depth(0, T, scale, K)
+        crop = preprocess(depth, depth > 0, K, size=64)
+        grasp = grasps_at_scale([top], scale)[0]
+        views.append((T, scale, crop, T @ grasp.T_obj_grasp, grasp.width))
+    renderer.close()
+    return views
+
+
+def oracle_vdnoc(input_view, experience) -> np.ndarray:
+    """The true V_{i;e}: each input pixel's canonical coordinate, posed as in the experience's
+    (possibly rolled) view and normalised by its eq. 1."""
+    T_i, scale_i, crop_i, _, _ = input_view
+    T_e, scale_e, roll = experience
+    u = (crop_i.points[crop_i.mask] - T_i[:3, 3]) @ T_i[:3, :3] / scale_i
+    x_e = (u * scale_e) @ (roll @ T_e[:3, :3]).T + roll @ T_e[:3, 3]
+    return x_e
+
+
+def test_oracle_transfer_recovers_the_grasp_under_new_pose_and_scale(mug_views):
+    model = load_model(BUNDLED)
+    T_e, scale_e, crop_e, grasp_e, width_e = mug_views[0]
+    _, _, crop_i, grasp_i, _ = input_view = mug_views[1]
+    rows = build_group(model, crop_e, grasp_e, width_e)
+    assert [r.rotation_deg for r in rows] == list(ROTATIONS_DEG)
+    for k, e in enumerate(rows):  # the view and every rotated duplicate
+        e.id = k
+        roll = e.T_cam_grasp[:3, :3] @ grasp_e[:3, :3].T
+        v = np.zeros_like(crop_i.points)
+        v[crop_i.mask] = to_vdnoc(
+            oracle_vdnoc(input_view, (T_e, scale_e, roll)), e.vdnoc_center, e.vdnoc_extent
+        )
+        proposal = transfer_grasp(crop_i.points, crop_i.mask, v, e, distance=0.5)
+        assert isinstance(proposal, GraspProposal), proposal
+        dt, dr = grasp_distance(proposal.T_cam_grasp, grasp_i)
+        assert dt < 0.005 and dr < 2.0, (e.rotation_deg, dt, dr)
+        assert proposal.score == pytest.approx(np.exp(-0.5))
+        assert proposal.roi_input.sum() >= e.roi.sum() // 2
+
+
+def test_rotated_duplicates_show_the_same_surface_rolled(mug_views):
+    _, _, crop, grasp, width = mug_views[0]
+    points = view_points(crop.depth, crop.mask, crop.K_crop)
+    S = crop.mask.shape[0]
+    axis = np.linalg.solve(crop.K_crop, [S / 2, S / 2, 1.0])
+    tree = cKDTree(points)
+    for angle in (-90.0, 45.0):
+        R = roll_about(axis, np.deg2rad(angle))
+        depth, mask = rolled_depth(crop.depth, crop.mask, crop.K_crop, R)
+        assert abs(mask.sum() - crop.mask.sum()) < 0.1 * crop.mask.sum()
+        rolled = view_points(depth, mask, crop.K_crop)
+        # Rolled back, every point lies on the original view's surface (within a pixel's size).
+        gap, _ = tree.query(rolled @ R)
+        assert np.median(gap) < 0.002 and np.percentile(gap, 95) < 0.006
+        # The ROI is where the rolled grasp's closing region meets the rolled surface.
+        T = grasp.copy()
+        T[:3, :] = R @ grasp[:3, :]
+        points_img = np.zeros((S, S, 3))
+        points_img[mask] = rolled
+        roi = roi_mask(points_img, mask, T, width)
+        assert (
+            abs(roi.sum() - roi_mask(crop.points, crop.mask, grasp, width).sum()) <= 0.2 * roi.sum()
+        )
+
+
+def test_kabsch_and_its_trimmed_form_recover_a_rotation():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=1).as_matrix()
+    source = rng.normal(size=(200, 3))
+    target = source @ R.T + [0.3, -1.0, 2.0]
+    np.testing.assert_allclose(kabsch(source, target), R, atol=1e-10)
+    noisy = target.copy()
+    noisy[:30] += rng.normal(scale=2.0, size=(30, 3))  # 15 % gross outliers
+    assert grasp_distance(pose(kabsch(source, noisy), 0), pose(R, 0))[1] > 1.0
+    R_trim = trimmed_kabsch(source, noisy, trim=0.2)
+    assert grasp_distance(pose(R_trim, 0), pose(R, 0))[1] < 0.01
+
+
+def test_roi_is_the_surface_between_the_fingers():
+    # A plane z = 1 m in front of the camera; a grasp approaching it along +z with its origin
+    # 1 cm behind the surface: the ROI is the rectangle |x| <= w/2 + slack, |y| <= 2 cm.
+    S = 41
+    xs = (np.arange(S) - 20) * 0.005 + 0.0013  # no point exactly on a boundary
+    points = np.stack([*np.meshgrid(xs, xs, indexing="xy"), np.ones((S, S))], axis=-1)
+    mask = np.ones((S, S), bool)
+    grasp = pose(np.eye(3), [0.0, 0.0, 1.01])
+    roi = roi_mask(points, mask, grasp, width=0.06)
+    expected = (np.abs(points[..., 0]) <= 0.035) & (np.abs(points[..., 1]) <= 0.02)
+    np.testing.assert_array_equal(roi, expected)
+
+
+def test_clusters_group_nearby_grasps_and_ignore_the_finger_swap():
+    R0 = np.eye(3)
+    flip = Rotation.from_euler("z", np.pi).as_matrix()
+    tilt = Rotation.from_euler("x", 10, degrees=True).as_matrix()
+    poses = [
+        pose(R0, [0, 0, 1]),
+        pose(R0 @ flip, [0.02, 0, 1]),  # the same grasp with the fingers swapped
+        pose(tilt, [0, 0.02, 1]),
+        pose(R0, [0.3, 0, 1]),  # far away
+        pose(Rotation.from_euler("x", 40, degrees=True).as_matrix(), [0, 0, 1]),  # turned
+    ]
+    scores = [0.5, 0.4, 0.3, 0.9, 0.2]
+    clusters = cluster_grasps(poses, [0.05] * 5, scores)
+    assert sorted(sorted(c.members) for c in clusters) == [[0, 1, 2], [3], [4]]
+    best = clusters[0]
+    assert best.members == [0, 1, 2] and best.score == pytest.approx(1.2)
+    # Its pose is the score-weighted mean: translation exactly, rotation between 0 and 10 deg.
+    np.testing.assert_allclose(best.T_cam_grasp[:3, 3], [0.008 / 1.2, 0.006 / 1.2, 1.0])
+    _, angle = grasp_distance(best.T_cam_grasp, poses[0])
+    assert 0 < angle < 10 * 0.3 / 1.2 + 0.5
+    np.testing.assert_allclose(mean_pose([poses[0], poses[1]])[:3, :3], R0, atol=1e-12)
+
+
+def test_fusion_follows_the_papers_rule():
+    candidates = [
+        pose(np.eye(3), [0, 0, 1]),
+        pose(np.eye(3), [0.5, 0, 1]),
+        pose(np.eye(3), [1, 0, 1]),
+    ]
+    experience = [
+        pose(np.eye(3), [0.01, 0, 1]),
+        pose(np.eye(3), [0.0, 0.02, 1]),
+        pose(np.eye(3), [1.0, 0.03, 1]),
+    ]
+    final = fuse_scores(candidates, [2.0, 4.0, 3.0], experience, [0.8, 0.6, 0.4])
+    # normalised baseline scores 0, 1, 0.5; experience scores mean(0.8, 0.6), none, 0.4
+    np.testing.assert_allclose(final, [(0 + 0.7) / 2, (1 + 0) / 2, (0.5 + 0.4) / 2])
+
+
+def test_offline_metric_ignores_rotation_about_the_approach():
+    truth = pose(np.eye(3), [0, 0, 1])
+    about_z = pose(Rotation.from_euler("z", 80, degrees=True).as_matrix(), [0.03, 0, 1])
+    tilted = pose(Rotation.from_euler("y", 20, degrees=True).as_matrix(), [0, 0, 1])
+    assert grasp_error(about_z, truth) == pytest.approx((0.03, 0.0), abs=1e-5)
+    assert grasp_is_correct(about_z, truth) and not grasp_is_correct(tilted, truth)
+    assert grasp_error(tilted, truth)[1] == pytest.approx(20.0)
