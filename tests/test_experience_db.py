@@ -1,0 +1,509 @@
+"""The experience database (dgcmjax.experience_db) and exact descriptor retrieval (dgcmjax.knn)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dgcmjax import experience_db
+from dgcmjax.experience import Experience
+from dgcmjax.experience_db import SCHEMA_VERSION, ExperienceDB, ExperienceDBError, main
+from dgcmjax.knn import DescriptorIndex
+
+S, D = 16, 8  # crop size and descriptor size of the test databases
+FINGERPRINT = "model-test-1"
+ROTATIONS = (0.0, -90.0, -45.0, 45.0, 90.0)
+TESTS = Path(__file__).resolve().parent
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def random_experience(
+    rng: np.random.Generator,
+    rotation_deg: float = 0.0,
+    *,
+    with_code: bool = True,
+    with_image: bool = True,
+    label: str | None = "mug",
+) -> Experience:
+    """An Experience of crop size S and descriptor size D with random arrays."""
+    T = np.eye(4)
+    T[:3, :3] = random_rotation(rng)
+    T[:3, 3] = rng.uniform(-0.5, 0.5, 3)
+    skips = None
+    if with_code:
+        skips = tuple(
+            rng.standard_normal((S >> (i + 1), S >> (i + 1), 2 + i)).astype(np.float32)
+            for i in range(3)
+        )
+    image = (None, None, None)
+    if with_image:
+        image = (
+            rng.uniform(0.3, 1.5, (24, 32)).astype(np.float32),
+            rng.random((24, 32)) > 0.5,
+            np.array([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]]),
+        )
+    return Experience(
+        descriptor=np.tanh(rng.standard_normal(D)).astype(np.float32),
+        normals=rng.standard_normal((S, S, 3)).astype(np.float32),
+        vdnoc=rng.random((S, S, 3)).astype(np.float32),
+        mask=rng.random((S, S)) > 0.3,
+        depth_crop=rng.uniform(0.3, 1.5, (S, S)).astype(np.float32),
+        roi=rng.random((S, S)) > 0.7,
+        K_crop=np.array([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]),
+        vdnoc_center=rng.standard_normal(3),
+        vdnoc_extent=rng.uniform(0.05, 0.2, 3),
+        T_cam_grasp=T,
+        width=float(rng.uniform(0.01, 0.08)),
+        rotation_deg=rotation_deg,
+        code=np.tanh(rng.standard_normal(D)).astype(np.float32) if with_code else None,
+        skips=skips,
+        depth=image[0],
+        image_mask=image[1],
+        K=image[2],
+        object_id=None if label is None else f"{label}_0",
+        class_name=label,
+        source="annotation" if label is None else f"trial:{rng.integers(1000)}",
+    )
+
+
+def random_group(
+    rng: np.random.Generator, size: int = 5, label: str | None = "mug", with_code: bool = True
+) -> list[Experience]:
+    """A grasp's rows: the view as seen (with the full image) and size - 1 rotated duplicates."""
+    rows = [random_experience(rng, 0.0, with_code=with_code, label=label)]
+    rows += [
+        random_experience(rng, r, with_code=with_code, with_image=False, label=label)
+        for r in ROTATIONS[1:size]
+    ]
+    for row in rows[1:]:
+        row.source, row.object_id = rows[0].source, rows[0].object_id
+    return rows
+
+
+def assert_same(a: Experience, b: Experience, ids: bool = True) -> None:
+    """Every field equal, arrays with the same dtype and values (id and group when ``ids``)."""
+    for field in dataclasses.fields(Experience):
+        if field.name in ("id", "group") and not ids:
+            continue
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(x, tuple) or isinstance(y, tuple):
+            assert isinstance(x, tuple) and isinstance(y, tuple), field.name
+            assert len(x) == len(y), field.name
+            pairs = list(zip(x, y, strict=True))
+        else:
+            pairs = [(x, y)]
+        for u, v in pairs:
+            if isinstance(u, np.ndarray) or isinstance(v, np.ndarray):
+                assert isinstance(u, np.ndarray) and isinstance(v, np.ndarray), field.name
+                assert u.dtype == v.dtype and np.array_equal(u, v), field.name
+            else:
+                assert u == v, field.name
+
+
+def brute_force(x: np.ndarray, ids: np.ndarray, queries: np.ndarray, k: int):
+    d = np.linalg.norm(x[None, :, :] - queries[:, None, :], axis=2)
+    order = np.argsort(d, axis=1)[:, :k]
+    return ids[order], np.take_along_axis(d, order, axis=1)
+
+
+def assert_brute_force_result(got, x, ids, queries, k):
+    """``got`` (ids, distances) is brute force's answer up to ties within float32 rounding.
+
+    Shapes and dtypes match, the distances match, and every returned id, at every rank, lies at
+    the brute-force distance of that rank (so ids differ only where distances tie).
+    """
+    got_ids, got_d = got
+    want_ids, want_d = brute_force(x, ids, queries, k)
+    assert got_ids.shape == got_d.shape == want_ids.shape
+    assert got_ids.dtype == np.int64 and got_d.dtype == np.float32
+    np.testing.assert_allclose(got_d, want_d, rtol=1e-5, atol=1e-6)
+    position = {int(i): r for r, i in enumerate(ids)}
+    rows = np.vectorize(position.__getitem__, otypes=[np.int64])(got_ids)
+    true_d = np.linalg.norm(x[rows] - queries[:, None, :], axis=2)
+    np.testing.assert_allclose(true_d, want_d, rtol=1e-5, atol=1e-6)
+    assert all(len(set(r)) == len(r) for r in got_ids.tolist())
+
+
+@pytest.fixture
+def db(tmp_path):
+    with ExperienceDB.create(tmp_path / "db", FINGERPRINT, D, S) as database:
+        yield database
+
+
+# --------------------------------------------------------------------------- DescriptorIndex
+
+
+@pytest.mark.parametrize("quantise_min_rows", [0, 10**9], ids=["pruned", "exhaustive"])
+def test_search_equals_brute_force_with_appends(quantise_min_rows):
+    rng = np.random.default_rng(0)
+    x = np.tanh(rng.standard_normal((3000, 24))).astype(np.float32)
+    ids = rng.permutation(10**6)[:3000].astype(np.int64)
+    index = DescriptorIndex(x[:1000], ids[:1000], quantise_min_rows=quantise_min_rows)
+    queries = np.concatenate([np.tanh(rng.standard_normal((6, 24))), x[[5, 2500]]]).astype(
+        np.float32
+    )
+    for n in (1000, 1001, 2200, 3000):
+        if n > len(index):
+            index.append(x[len(index) : n], ids[len(index) : n])
+        for k in (1, 10, n + 5):
+            got = index.search(queries, k)
+            assert got[0].shape == (len(queries), min(k, n))
+            assert_brute_force_result(got, x[:n], ids[:n], queries, k)
+            if k == 10:  # no near ties among the nearest: the very same ids
+                np.testing.assert_array_equal(got[0], brute_force(x[:n], ids[:n], queries, k)[0])
+    assert len(index) == 3000
+
+
+def test_search_stays_exact_for_rows_outside_the_grid():
+    """Rows appended after the codes were built, far outside their range, are still found."""
+    rng = np.random.default_rng(1)
+    x = np.tanh(rng.standard_normal((2000, 16))).astype(np.float32)
+    index = DescriptorIndex(x, np.arange(2000), quantise_min_rows=0)
+    q = np.tanh(rng.standard_normal((3, 16))).astype(np.float32)
+    index.search(q, 5)  # builds the codes
+    far = (5.0 * rng.standard_normal((10, 16))).astype(np.float32)
+    far[0] = q[1] + 1e-3  # the nearest row of query 1, outside the grid
+    index.append(far, np.arange(2000, 2010))
+    all_x, all_ids = np.concatenate([x, far]), np.arange(2010)
+    got = index.search(q, 5)
+    assert_brute_force_result(got, all_x, all_ids, q, 5)
+    assert got[0][1, 0] == 2000
+
+
+@pytest.mark.parametrize("data", ["scaled dimensions", "tight clusters", "integer ties"])
+def test_pruned_search_is_exact_on_awkward_data(data):
+    rng = np.random.default_rng(2)
+    n, d = 1500, 40
+    if data == "scaled dimensions":  # one grid step for dimensions of very different ranges
+        x = rng.standard_normal((n, d)) * np.exp(rng.uniform(-3, 3, d))
+    elif data == "tight clusters":
+        x = np.repeat(rng.standard_normal((n // 10, d)), 10, axis=0)
+        x += 1e-4 * rng.standard_normal((n, d))
+    else:  # many exactly equal distances
+        x = rng.integers(0, 3, (n, d)).astype(float)
+    x = x.astype(np.float32)
+    ids = np.arange(n) * 2
+    index = DescriptorIndex(x, ids, quantise_min_rows=0)
+    queries = (x[[3, 700, 1400]] + 1e-3 * rng.standard_normal((3, d))).astype(np.float32)
+    for k in (1, 10, 150):
+        assert_brute_force_result(index.search(queries, k), x, ids, queries, k)
+
+
+def test_search_single_query_empty_index_and_bad_input():
+    empty = DescriptorIndex(np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
+    ids, d = empty.search(np.zeros(4, np.float32), 3)
+    assert ids.shape == d.shape == (1, 0) and len(empty) == 0
+    empty.append(np.ones(4, np.float32), 7)
+    ids, d = empty.search(np.zeros(4), 3)
+    assert ids.tolist() == [[7]] and d[0, 0] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="shape"):
+        empty.search(np.zeros(5), 1)
+    with pytest.raises(ValueError, match="finite"):
+        empty.append(np.full(4, np.nan), 8)
+
+
+# --------------------------------------------------------------------------- storing and loading
+
+
+def test_round_trip_reproduces_every_field(db):
+    rng = np.random.default_rng(2)
+    group = random_group(rng)
+    no_code = random_group(rng, size=2, label=None, with_code=False)
+    empty_skips = random_group(rng, size=1)
+    empty_skips[0].skips = ()
+    stored = [group, no_code, empty_skips]
+    for rows in stored:
+        db.add_group(rows)
+    loaded = db.get_many([r.id for rows in stored for r in rows])
+    for original, back in zip([r for rows in stored for r in rows], loaded, strict=True):
+        assert_same(original, back)
+    assert loaded[len(group)].code is None and loaded[len(group)].skips is None
+    assert loaded[len(group)].class_name is None and loaded[-1].skips == ()
+    assert loaded[1].depth is None and loaded[0].depth is not None
+    assert_same(db.get(group[2].id), group[2])
+
+
+def test_groups_and_ids(db):
+    rng = np.random.default_rng(3)
+    first, second = random_group(rng), random_group(rng, size=3, label="can")
+    ids1, ids2 = db.add_group(first), db.add_group(second)
+    assert ids1 == [r.id for r in first] and ids2 == [r.id for r in second]
+    assert all(r.group == ids1[0] for r in first) and all(r.group == ids2[0] for r in second)
+    assert ids2[0] > ids1[-1] and len(set(ids1 + ids2)) == 8
+    assert len(db) == 8
+    groups = db.groups()
+    assert [g.group for g in groups] == [ids1[0], ids2[0]]
+    assert groups[1].ids == tuple(ids2) and groups[1].rotations == ROTATIONS[:3]
+    assert groups[1].size == 3 and groups[1].class_name == "can"
+    assert [e.id for e in db.get_many([ids2[1], ids1[0], ids2[1]])] == [ids2[1], ids1[0], ids2[1]]
+    with pytest.raises(KeyError, match="999"):
+        db.get(999)
+    summary = db.summary()
+    assert summary["classes"] == {"can": {"groups": 1, "rows": 3}, "mug": {"groups": 1, "rows": 5}}
+    assert summary["sources"] == {"trial": 2} and summary["rows"] == 8
+
+
+def test_knn_equals_brute_force_over_the_descriptors(db):
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        db.add_group(random_group(rng))
+    queries = np.tanh(rng.standard_normal((4, D))).astype(np.float32)
+    ids, x = db.descriptors()
+    assert x.shape == (30, D) and ids.tolist() == sorted(ids.tolist())
+    assert_brute_force_result(db.knn(queries, k=7), x, ids, queries, 7)
+    db.add_group(random_group(rng))  # the index takes in the new rows
+    ids, x = db.descriptors()
+    assert_brute_force_result(db.knn(queries, k=40), x, ids, queries, 40)
+
+
+# --------------------------------------------------------------------------- refusals
+
+
+def test_fingerprint_mismatch_names_both_and_the_fix(db):
+    directory = db.path.parent
+    with pytest.raises(ExperienceDBError) as e:
+        ExperienceDB.open(directory, model_fingerprint="other-model")
+    message = str(e.value)
+    assert FINGERPRINT in message and "other-model" in message and str(directory) in message
+    assert "use the model this database was built with, or build a new database" in message
+    ExperienceDB.open(directory, model_fingerprint=FINGERPRINT).close()
+
+
+def test_newer_schema_version_is_refused(db):
+    db.close()
+    with sqlite3.connect(db.path) as conn:
+        conn.execute(
+            "UPDATE meta SET value = ? WHERE key = 'schema_version'", (SCHEMA_VERSION + 1,)
+        )
+    with pytest.raises(ExperienceDBError, match="newer.*upgrade dgcmjax"):
+        ExperienceDB.open(db.path.parent)
+
+
+def test_missing_corrupt_and_foreign_files_are_refused(tmp_path):
+    with pytest.raises(ExperienceDBError, match="does not exist"):
+        ExperienceDB.open(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ExperienceDBError, match="missing"):
+        ExperienceDB.open(tmp_path / "empty")
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    (garbage / experience_db.DB_FILE).write_bytes(b"this is no database " * 500)
+    with pytest.raises(ExperienceDBError, match="corrupt.*build a new database") as e:
+        ExperienceDB.open(garbage)
+    assert str(garbage / experience_db.DB_FILE) in str(e.value)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    with sqlite3.connect(foreign / experience_db.DB_FILE) as conn:
+        conn.execute("CREATE TABLE t (x)")
+    with pytest.raises(ExperienceDBError, match="not an experience database"):
+        ExperienceDB.open(foreign)
+    with pytest.raises(ExperienceDBError, match="already exists"):
+        ExperienceDB.create(foreign, FINGERPRINT, D, S)
+
+
+def test_truncated_file_is_reported_as_corrupt(tmp_path):
+    rng = np.random.default_rng(5)
+    with ExperienceDB.create(tmp_path / "db", FINGERPRINT, D, S) as database:
+        for _ in range(10):
+            database.add_group(random_group(rng))
+        path = database.path
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with (
+        pytest.raises(ExperienceDBError, match="corrupt|integrity"),
+        ExperienceDB.open(path.parent) as database,
+    ):
+        database.check()
+        database.get_many(range(1, 51))
+
+
+def _mutations():
+    def set_field(name, value):
+        return lambda rows: setattr(rows[1], name, value)
+
+    return {
+        "normals shape": (set_field("normals", np.zeros((S, S, 4), np.float32)), "normals"),
+        "descriptor size": (set_field("descriptor", np.zeros(D + 1, np.float32)), "descriptor"),
+        "nan": (lambda rows: rows[2].vdnoc.__setitem__((0, 0, 0), np.nan), "NaN"),
+        "first rotated": (lambda rows: setattr(rows[0], "rotation_deg", 45.0), "rotation_deg 0"),
+        "not rigid": (lambda rows: rows[1].T_cam_grasp.__setitem__((0, 0), 2.0), "rigid"),
+        "image on duplicate": (set_field("depth", np.zeros((4, 4), np.float32)), "first row only"),
+        "other class": (set_field("class_name", "bowl"), "differs"),
+        "skips without code": (set_field("code", None), "skips"),
+        "negative width": (set_field("width", -0.01), "width"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_mutations()))
+def test_invalid_groups_are_refused_and_nothing_is_stored(db, case):
+    mutate, words = _mutations()[case]
+    rows = random_group(np.random.default_rng(6))
+    mutate(rows)
+    with pytest.raises(ExperienceDBError, match=words) as e:
+        db.add_group(rows)
+    assert "nothing was stored" in str(e.value) and "row " in str(e.value)
+    assert len(db) == 0 and all(r.id is None for r in rows)
+    with pytest.raises(ExperienceDBError, match="at least one row"):
+        db.add_group([])
+
+
+def test_readonly_refuses_writes(db):
+    db.add_group(random_group(np.random.default_rng(7)))
+    with ExperienceDB.open(db.path.parent, readonly=True) as reader:
+        assert len(reader) == 5
+        with pytest.raises(ExperienceDBError, match="read-only"):
+            reader.add_group(random_group(np.random.default_rng(8)))
+
+
+# --------------------------------------------------------------------------- crashes and concurrency
+
+_WRITER = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_experience_db import random_group
+from dgcmjax.experience_db import ExperienceDB
+rng = np.random.default_rng(int(sys.argv[1]))
+with ExperienceDB.open({directory!r}) as db:
+    while True:
+        ids = db.add_group(random_group(rng, size=int(rng.integers(1, 6))))
+        print(ids[0], len(ids), flush=True)
+"""
+
+
+def start_writer(directory: Path, seed: int) -> subprocess.Popen:
+    code = _WRITER.format(tests=str(TESTS), directory=str(directory))
+    return subprocess.Popen(
+        [sys.executable, "-c", code, str(seed)], stdout=subprocess.PIPE, text=True
+    )
+
+
+def test_groups_committed_before_a_sigkill_survive_intact(db):
+    writer = start_writer(db.path.parent, seed=9)
+    committed = {}
+    try:
+        while len(committed) < 8:
+            line = writer.stdout.readline()
+            assert line, "the writer died"
+            group, size = map(int, line.split())
+            committed[group] = size
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+    assert writer.returncode == -signal.SIGKILL
+    with ExperienceDB.open(db.path.parent) as after:
+        after.check()  # PRAGMA integrity_check, and every group whole
+        with sqlite3.connect(after.path) as conn:
+            assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+        groups = {g.group: g for g in after.groups()}
+        assert set(committed) <= set(groups)
+        for group, size in committed.items():
+            rows = after.get_many(groups[group].ids)
+            assert len(rows) == size == groups[group].size
+            for row in rows:
+                assert row.group == group and row.normals.shape == (S, S, 3)
+                assert np.isfinite(row.descriptor).all() and np.isfinite(row.vdnoc).all()
+                assert row.T_cam_grasp.shape == (4, 4) and row.mask.dtype == bool
+
+
+def test_a_reader_sees_committed_groups_only_and_whole(db):
+    rng = np.random.default_rng(10)
+    with ExperienceDB.open(db.path.parent, readonly=True) as reader:
+        assert len(reader) == 0 and reader.knn(np.zeros(D), 3)[0].shape == (1, 0)
+        rows = random_group(rng)
+        encoded = experience_db._encode_group(rows, S, D)
+        with db._write() as conn:  # a transaction held open: the reader must not see its rows
+            db._insert_group(conn, [("uid", time.time(), e) for e in encoded])
+            assert len(reader) == 0 and reader.groups() == []
+        assert len(reader) == 5 and len(reader.groups()) == 1
+        new = db.add_group(random_group(rng))
+        ids, _ = reader.knn(rows[0].descriptor, k=20)
+        assert set(new) <= set(ids[0].tolist()) and ids.shape == (1, 10)
+
+
+def test_concurrent_reader_never_sees_a_partial_group(db):
+    writer = start_writer(db.path.parent, seed=11)
+    try:
+        assert writer.stdout.readline()
+        with ExperienceDB.open(db.path.parent, readonly=True) as reader:
+            seen = 0
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline:
+                groups = reader.groups()
+                assert all(len(g.ids) == g.size for g in groups)
+                ids, _ = reader.knn(np.zeros(D), k=10**6)
+                assert ids.shape[1] >= sum(g.size for g in groups)
+                seen = max(seen, len(groups))
+    finally:
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+    assert seen > 1
+
+
+# --------------------------------------------------------------------------- export, import, CLI
+
+
+def test_export_import_round_trip(db, tmp_path):
+    rng = np.random.default_rng(12)
+    originals = [random_group(rng), random_group(rng, size=2, label="can", with_code=False)]
+    for rows in originals:
+        db.add_group(rows)
+    exported = db.export(tmp_path / "snapshot.sqlite")
+    assert exported.is_file() and not list(tmp_path.glob("*.tmp-*"))
+    with ExperienceDB.create(tmp_path / "fresh", FINGERPRINT, D, S) as fresh:
+        fresh.add_group(random_group(rng, size=1, label="bowl"))  # ids differ from the source's
+        assert fresh.import_file(exported) == 2
+        assert fresh.import_file(exported) == 0  # groups already present are skipped
+        groups = fresh.groups()
+        assert [g.size for g in groups] == [1, 5, 2]
+        for rows, g in zip(originals, groups[1:], strict=True):
+            loaded = fresh.get_many(g.ids)
+            assert all(r.group == g.group for r in loaded) and g.uid != ""
+            for original, back in zip(rows, loaded, strict=True):
+                assert_same(original, back, ids=False)
+        fresh.check()
+    with (
+        ExperienceDB.create(tmp_path / "other", "another-model", D, S) as other,
+        pytest.raises(ExperienceDBError, match="same model"),
+    ):
+        other.import_file(exported)
+
+
+def test_cli_list_export_import(db, tmp_path, capsys):
+    rng = np.random.default_rng(13)
+    db.add_group(random_group(rng, label="mug"))
+    db.add_group(random_group(rng, size=3, label="pitcher"))
+    directory = str(db.path.parent)
+    assert main(["list", directory]) == 0
+    out = capsys.readouterr().out
+    assert "mug" in out and "pitcher" in out and "total" in out and "-90,-45" in out
+    assert main(["list", directory, "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert listed["summary"]["classes"]["pitcher"] == {"groups": 1, "rows": 3}
+    assert len(listed["groups"]) == 2
+    out_file = str(tmp_path / "out.sqlite")
+    assert main(["export", directory, out_file]) == 0
+    assert main(["import", out_file, str(tmp_path / "copy")]) == 0
+    assert "imported 2 groups" in capsys.readouterr().out
+    with ExperienceDB.open(tmp_path / "copy", model_fingerprint=FINGERPRINT) as copy:
+        assert len(copy) == 8
+    assert main(["list", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "does not exist" in err and "Traceback" not in err
