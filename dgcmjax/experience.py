@@ -185,7 +185,7 @@ def build_group(
                 skips=None if skips is None else tuple(s[k] for s in skips),
                 depth=depth if k == 0 else None,
                 image_mask=image_mask if k == 0 else None,
-                K=crop.K if k == 0 else None,
+                K=crop.K if k == 0 and depth is not None else None,
                 object_id=object_id,
                 class_name=class_name,
                 source=source,

@@ -1,0 +1,165 @@
+"""Grasp proposals for your own depth image, from a stored experience database.
+
+    python -m dgcmjax.propose --model models/small.npz --db DIR --depth depth.png \\
+        --mask mask.png --intrinsics fx,fy,cx,cy --json grasps.json [--png grasps.png]
+
+Inputs: depth as ``.npy`` (float metres, or integer millimetres) or a 16-bit ``.png``
+(millimetres, 0 = no return); mask as ``.npy`` or ``.png`` (non-zero = object), the depth's
+resolution; intrinsics of the depth image in pixels. Output JSON: the clustered grasps, best first
+(``T_cam_grasp`` 4x4 in the camera frame, OpenCV axes, metres; gripper z = approach, x = closing),
+every transferred proposal with the experience it came from, the experiences that gave none and
+why, the nearest experiences, and the time per stage. Build a database with
+``python -m dgcmjax.experience_db`` (``list``, ``export``, ``import``) or the Python API.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from render.preprocess import PreprocessError
+
+
+class InputFileError(ValueError):
+    """An input image that cannot be read; the message names the file and the fix."""
+
+
+def read_image(path: str | Path, what: str) -> np.ndarray:
+    """(H, W) array of a ``.npy`` or ``.png`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(f"{what} file {path} does not exist")
+    try:
+        if path.suffix.lower() == ".npy":
+            image = np.load(path, allow_pickle=False)
+        elif path.suffix.lower() == ".png":
+            from PIL import Image
+
+            image = np.asarray(Image.open(path))
+        else:
+            raise InputFileError(f"{what} file {path}: use .npy or .png")
+    except (OSError, ValueError) as error:
+        if isinstance(error, InputFileError):
+            raise
+        raise InputFileError(f"{what} file {path} cannot be read: {error}") from None
+    if image.ndim == 3 and what == "mask":
+        image = image[..., 0]
+    if image.ndim != 2:
+        raise InputFileError(f"{what} file {path} holds a {image.shape} array; need (H, W)")
+    return image
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+    try:
+        fx, fy, cx, cy = (float(x) for x in text.split(","))
+    except ValueError:
+        raise InputFileError(
+            f"--intrinsics must be four numbers fx,fy,cx,cy (pixels), got {text!r}"
+        ) from None
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def result_json(result) -> dict:
+    """The JSON-ready summary of a :class:`dgcmjax.proposer.ProposalResult`."""
+    by_id = {e.id: e for e in result.experiences}
+    proposals = result.proposals
+    return {
+        "grasps": [
+            {
+                "T_cam_grasp": c.T_cam_grasp.tolist(),
+                "width": c.width,
+                "score": c.score,
+                "experiences": [proposals[k].experience_id for k in c.members],
+            }
+            for c in result.clusters
+        ],
+        "proposals": [
+            {
+                "T_cam_grasp": p.T_cam_grasp.tolist(),
+                "width": p.width,
+                "score": p.score,
+                "descriptor_distance": p.distance,
+                "experience_id": p.experience_id,
+                "roi_pixels": int(p.roi_input.sum()) if p.roi_input is not None else 0,
+                "icp_fitness": p.icp_fitness,
+            }
+            for p in proposals
+        ],
+        "failures": [
+            {"experience_id": f.experience_id, "reason": f.reason} for f in result.failures
+        ],
+        "nearest": [
+            {
+                "id": int(i),
+                "distance": float(d),
+                "class_name": by_id[int(i)].class_name,
+                "object_id": by_id[int(i)].object_id,
+                "rotation_deg": by_id[int(i)].rotation_deg,
+                "source": by_id[int(i)].source,
+            }
+            for i, d in zip(result.neighbour_ids, result.neighbour_distances, strict=True)
+        ],
+        "timings_ms": result.timings_ms,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dgcmjax.propose",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--model", required=True, help="exported model.npz")
+    parser.add_argument("--db", required=True, help="experience database directory")
+    parser.add_argument("--depth", required=True)
+    parser.add_argument("--mask", required=True)
+    parser.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy in pixels")
+    parser.add_argument("--json", required=True, help="where to write the grasps")
+    parser.add_argument("--png", default=None, help="a picture of the proposal")
+    parser.add_argument("--backend", default="numpy", choices=("numpy", "jax"))
+    parser.add_argument("-k", type=int, default=10, help="experiences retrieved")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    from dgcmjax.experience_db import ExperienceDB, ExperienceDBError
+    from dgcmjax.inference import load_model, model_fingerprint
+    from dgcmjax.numpy_model import ModelFileError
+    from dgcmjax.proposer import GraspProposer
+    from render.manifest import atomic_write_bytes
+
+    try:
+        depth = read_image(args.depth, "depth")
+        mask = read_image(args.mask, "mask")
+        K = parse_intrinsics(args.intrinsics)
+        model = load_model(args.model, args.backend)
+        with ExperienceDB.open(args.db, model_fingerprint=model_fingerprint(args.model)) as db:
+            result = GraspProposer(model, db, k=args.k).propose(depth, mask, K)
+    except (InputFileError, PreprocessError, ModelFileError, ExperienceDBError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    summary = {"model": str(args.model), "db": str(args.db), **result_json(result)}
+    atomic_write_bytes(Path(args.json), json.dumps(summary, indent=1).encode())
+    if args.png:
+        import io
+
+        from dgcmjax.drawing import proposal_sheet
+
+        buf = io.BytesIO()
+        proposal_sheet(result).save(buf, format="PNG")
+        atomic_write_bytes(Path(args.png), buf.getvalue())
+    best = result.best
+    if best is None:
+        print(f"no grasp: {len(result.failures)} experiences failed to transfer", file=sys.stderr)
+        return 1
+    print(
+        f"best grasp: score {best.score:.3f} from {len(best.members)} proposals, "
+        f"width {best.width * 100:.1f} cm, at {np.round(best.T_cam_grasp[:3, 3], 3).tolist()} m"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,177 @@
+"""The proposal pipeline end to end: database on disk, the propose CLI, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import BUNDLED_MODEL
+from PIL import Image
+
+from dgcmjax import propose
+from dgcmjax.clustering import grasp_error
+from dgcmjax.experience import build_group
+from dgcmjax.experience_db import ExperienceDB
+from dgcmjax.inference import load_model, model_fingerprint
+from dgcmjax.offline import render_views, top_grasp
+from dgcmjax.proposer import GraspProposer, MemoryExperiences
+from render.camera import HSR_HEAD
+from render.objects import make_procedural
+from render.preprocess import preprocess
+
+
+@pytest.fixture(scope="module")
+def views():
+    objects = [make_procedural(name, 5, seed=0) for name in ("can", "mug")]
+    return render_views(objects, views=3, seed=4)
+
+
+@pytest.fixture(scope="module")
+def database(tmp_path_factory, views):
+    model = load_model(BUNDLED_MODEL)
+    directory = tmp_path_factory.mktemp("db") / "experiences"
+    db = ExperienceDB.create(
+        directory,
+        model_fingerprint(BUNDLED_MODEL),
+        model.config.descriptor_dim,
+        model.config.crop_size,
+    )
+    for per_object in views:
+        v = per_object[0]
+        crop = preprocess(v.depth, v.mask, HSR_HEAD.K, size=model.config.crop_size)
+        db.add_group(
+            build_group(
+                model,
+                crop,
+                v.T_cam_grasp,
+                v.width,
+                depth=v.depth,
+                image_mask=v.mask,
+                object_id=v.object_id,
+                class_name=v.class_name,
+            )
+        )
+    db.close()
+    return directory
+
+
+def test_database_and_memory_store_propose_the_same_grasps(database, views):
+    model = load_model(BUNDLED_MODEL)
+    memory = MemoryExperiences()
+    with ExperienceDB.open(database, model_fingerprint(BUNDLED_MODEL)) as db:
+        rows = db.get_many([i for i in range(1, len(db) + 1)])
+        for group in sorted({r.group for r in rows}):
+            memory.add_group([r for r in rows if r.group == group])
+        v = views[1][1]  # another view of the mug
+        on_disk = GraspProposer(model, db).propose(v.depth, v.mask, HSR_HEAD.K)
+    in_memory = GraspProposer(model, memory).propose(v.depth, v.mask, HSR_HEAD.K)
+    assert on_disk.best is not None and in_memory.best is not None
+    np.testing.assert_allclose(on_disk.best.T_cam_grasp, in_memory.best.T_cam_grasp, atol=1e-9)
+    assert on_disk.experiences[0].class_name == "mug"
+    dt, dr = grasp_error(on_disk.best.T_cam_grasp, v.T_cam_grasp)
+    assert dt < 0.05 and dr < 15
+
+
+def test_propose_cli_writes_grasps_and_a_picture(tmp_path, database, views):
+    v = views[0][2]  # a new view of the can
+    depth_mm = np.round(v.depth * 1000).astype(np.uint16)
+    Image.fromarray(depth_mm).save(tmp_path / "depth.png")
+    np.save(tmp_path / "mask.npy", v.mask)
+    K = HSR_HEAD
+    code = propose.main(
+        [
+            "--model",
+            str(BUNDLED_MODEL),
+            "--db",
+            str(database),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--mask",
+            str(tmp_path / "mask.npy"),
+            "--intrinsics",
+            f"{K.fx},{K.fy},{K.cx},{K.cy}",
+            "--json",
+            str(tmp_path / "out.json"),
+            "--png",
+            str(tmp_path / "out.png"),
+        ]
+    )
+    assert code == 0
+    out = json.loads((tmp_path / "out.json").read_text())
+    best = np.array(out["grasps"][0]["T_cam_grasp"])
+    assert out["nearest"][0]["class_name"] == "can"
+    dt, dr = grasp_error(best, v.T_cam_grasp)
+    assert dt < 0.05 and dr < 15
+    assert set(out["timings_ms"]) >= {"preprocess", "encode", "retrieve", "decode", "transfer"}
+    picture = Image.open(tmp_path / "out.png")
+    assert picture.size[0] > 3 * 192 and picture.size[1] > 2 * 192
+
+
+def test_propose_cli_errors_name_the_problem(tmp_path, database, views, capsys):
+    v = views[0][0]
+    np.save(tmp_path / "depth.npy", v.depth)
+    np.save(tmp_path / "empty.npy", np.zeros_like(v.mask))
+    np.save(tmp_path / "small.npy", np.zeros((10, 10), bool))
+    common = [
+        "--model",
+        str(BUNDLED_MODEL),
+        "--db",
+        str(database),
+        "--json",
+        str(tmp_path / "o.json"),
+    ]
+    cases = [
+        (
+            [
+                "--depth",
+                str(tmp_path / "depth.npy"),
+                "--mask",
+                str(tmp_path / "empty.npy"),
+                "--intrinsics",
+                "538,538,315,233",
+            ],
+            "mask is empty",
+        ),
+        (
+            [
+                "--depth",
+                str(tmp_path / "depth.npy"),
+                "--mask",
+                str(tmp_path / "small.npy"),
+                "--intrinsics",
+                "538,538,315,233",
+            ],
+            "does not match depth shape",
+        ),
+        (
+            [
+                "--depth",
+                str(tmp_path / "nope.png"),
+                "--mask",
+                str(tmp_path / "small.npy"),
+                "--intrinsics",
+                "538,538,315,233",
+            ],
+            "does not exist",
+        ),
+        (
+            [
+                "--depth",
+                str(tmp_path / "depth.npy"),
+                "--mask",
+                str(tmp_path / "empty.npy"),
+                "--intrinsics",
+                "538,538",
+            ],
+            "fx,fy,cx,cy",
+        ),
+    ]
+    for extra, message in cases:
+        assert propose.main(common + extra) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_top_grasp_is_the_across_body_one():
+    mug = make_procedural("mug", 0, seed=3)
+    grasp = top_grasp(mug)
+    assert grasp.kind == "top" and grasp.width > 0.05  # not the rim pinch
