@@ -1,0 +1,186 @@
+"""Offline grasp-transfer accuracy on rendered views (the paper's "Increasing Experience" test).
+
+    python -m dgcmjax.offline --model models/small.npz --json offline.json
+
+Objects: instances of the classes can, mug, cup and bottle that the bundled model never saw in
+training (by default instance 5, the one ``configs/data/small.py`` holds out, and instances 6
+and 7, which it never rendered). Each instance is rendered from ``views`` random views
+(``render.poses.PoseSampler``: the paper's camera distances and view angles, scale 1); the
+annotation of every view is the instance's canonical top grasp. For ``n`` experiences per
+instance, the first ``n`` views of every instance (with their rotated duplicates) form one
+all-class database, and every other view is a query: correct when the best cluster's grasp is
+within 5 cm and 15 degrees (about the gripper's x and y) of the annotation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dgcmjax.clustering import grasp_error
+from dgcmjax.experience import build_group
+from dgcmjax.proposer import GraspProposer, MemoryExperiences
+from render.camera import HSR_HEAD
+from render.objects import ObjectModel, grasps_at_scale, make_procedural
+from render.poses import PoseSampler, pose_from_view
+from render.preprocess import preprocess
+from render.view_scene import ObjectViewRenderer
+
+CLASSES = ("can", "mug", "cup", "bottle")
+INSTANCES = (5, 6, 7)
+LIBRARY_SEED = 0  # configs/data/paper.py's seed: the instances the bundled model's data used
+
+
+@dataclass
+class View:
+    """One rendered view: full-image depth (H, W) metres, mask, and the annotated grasp."""
+
+    object_id: str
+    class_name: str
+    depth: np.ndarray
+    mask: np.ndarray
+    T_cam_grasp: np.ndarray
+    width: float
+
+
+def top_grasp(obj: ObjectModel):
+    """The canonical top grasp: the first 'top' annotation (across the body, not a rim pinch)."""
+    for grasp in obj.grasps:
+        if grasp.kind == "top":
+            return grasp
+    raise ValueError(f"{obj.object_id} has no top grasp annotation")
+
+
+def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[list[View]]:
+    """``views`` views of each object (head-camera intrinsics), per object."""
+    K = HSR_HEAD.K
+    renderer = ObjectViewRenderer(objects, HSR_HEAD.width, HSR_HEAD.height)
+    sampler = PoseSampler(HSR_HEAD)
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, obj in enumerate(objects):
+        grasp = grasps_at_scale([top_grasp(obj)], np.ones(3))[0]
+        rows = []
+        while len(rows) < views:
+            T = pose_from_view(sampler.view(rng, cylindrical=False), K)
+            depth = renderer.depth(k, T, np.ones(3), K)
+            if np.count_nonzero(depth) < 200:
+                continue
+            rows.append(
+                View(
+                    obj.object_id,
+                    obj.class_name,
+                    depth,
+                    depth > 0,
+                    T @ grasp.T_obj_grasp,
+                    grasp.width,
+                )
+            )
+        out.append(rows)
+    renderer.close()
+    return out
+
+
+def evaluate(
+    model, per_object: list[list[View]], experiences_per_instance: int
+) -> tuple[dict[str, float], list[dict]]:
+    """Accuracy per class (and 'overall') with the first n views of each object as experience."""
+    K = HSR_HEAD.K
+    store = MemoryExperiences()
+    S = model.config.crop_size
+    for views in per_object:
+        for v in views[:experiences_per_instance]:
+            crop = preprocess(v.depth, v.mask, K, size=S)
+            store.add_group(
+                build_group(
+                    model,
+                    crop,
+                    v.T_cam_grasp,
+                    v.width,
+                    object_id=v.object_id,
+                    class_name=v.class_name,
+                )
+            )
+    proposer = GraspProposer(model, store)
+    records = []
+    for views in per_object:
+        for v in views[experiences_per_instance:]:
+            result = proposer.propose(v.depth, v.mask, K)
+            best = result.best
+            dt, dr = grasp_error(best.T_cam_grasp, v.T_cam_grasp) if best else (np.inf, np.inf)
+            nearest = result.experiences[0] if result.experiences else None
+            records.append(
+                {
+                    "object_id": v.object_id,
+                    "class_name": v.class_name,
+                    "correct": bool(dt < 0.05 and dr < 15.0),
+                    "translation_error_m": float(dt),
+                    "rotation_error_deg": float(dr),
+                    "nearest_class": nearest.class_name if nearest else None,
+                    "nearest_distance": result.nearest_distance,
+                    "proposals": len(result.proposals),
+                    "ms": float(sum(result.timings_ms.values())),
+                }
+            )
+    by_class: dict[str, list[bool]] = defaultdict(list)
+    for r in records:
+        by_class[r["class_name"]].append(r["correct"])
+    accuracy = {name: float(np.mean(v)) for name, v in sorted(by_class.items())}
+    accuracy["overall"] = float(np.mean([r["correct"] for r in records]))
+    return accuracy, records
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dgcmjax.offline",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--model", default="models/small.npz")
+    parser.add_argument("--backend", default="numpy", choices=("numpy", "jax"))
+    parser.add_argument("--classes", default=",".join(CLASSES))
+    parser.add_argument("--instances", default=",".join(map(str, INSTANCES)))
+    parser.add_argument("--views", type=int, default=12, help="views rendered per instance")
+    parser.add_argument("--experiences", default="1,2", help="experiences per instance to test")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    from dgcmjax.inference import load_model
+
+    model = load_model(args.model, args.backend)
+    objects = [
+        make_procedural(name, int(i), seed=LIBRARY_SEED)
+        for name in args.classes.split(",")
+        for i in args.instances.split(",")
+    ]
+    t0 = time.perf_counter()
+    per_object = render_views(objects, args.views, args.seed)
+    report: dict = {"model": str(args.model), "views_per_instance": args.views, "results": {}}
+    for n in (int(x) for x in args.experiences.split(",")):
+        accuracy, records = evaluate(model, per_object, n)
+        ms = [r["ms"] for r in records]
+        report["results"][str(n)] = {
+            "accuracy": accuracy,
+            "queries": len(records),
+            "median_ms_per_query": float(np.median(ms)),
+            "records": records,
+        }
+        table = "  ".join(f"{k} {v:.3f}" for k, v in accuracy.items())
+        print(f"{n} experience(s) per instance: {table}  ({len(records)} queries)")
+    report["seconds"] = time.perf_counter() - t0
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
