@@ -9,12 +9,15 @@ and 7, which it never rendered). Each instance is rendered from ``views`` random
 annotation of every view is the instance's canonical top grasp. For ``n`` experiences per
 instance, the first ``n`` views of every instance (with their rotated duplicates) form one
 all-class database, and every other view is a query: correct when the best cluster's grasp is
-within 5 cm and 15 degrees (about the gripper's x and y) of the annotation.
+within 5 cm and 15 degrees (about the gripper's x and y) of the annotation. A second pass leaves
+each query's own instance out of the database (``other_instances_only``: every grasp then comes
+from another instance of the class or from another class).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -28,6 +31,7 @@ import numpy as np
 from dgcmjax.clustering import grasp_error
 from dgcmjax.experience import build_group
 from dgcmjax.proposer import GraspProposer, MemoryExperiences
+from dgcmjax.transfer import DEFAULT_SETTINGS, TransferSettings
 from render.camera import HSR_HEAD
 from render.objects import ObjectModel, grasps_at_scale, make_procedural
 from render.poses import PoseSampler, pose_from_view
@@ -89,16 +93,15 @@ def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[
     return out
 
 
-def evaluate(
-    model, per_object: list[list[View]], experiences_per_instance: int
-) -> tuple[dict[str, float], list[dict]]:
-    """Accuracy per class (and 'overall') with the first n views of each object as experience."""
-    K = HSR_HEAD.K
+def build_store(model, per_object: list[list[View]], n: int, skip: str | None = None):
+    """An in-memory database of the first ``n`` views of every object but ``skip``."""
     store = MemoryExperiences()
     S = model.config.crop_size
     for views in per_object:
-        for v in views[:experiences_per_instance]:
-            crop = preprocess(v.depth, v.mask, K, size=S)
+        for v in views[:n]:
+            if v.object_id == skip:
+                continue
+            crop = preprocess(v.depth, v.mask, HSR_HEAD.K, size=S)
             store.add_group(
                 build_group(
                     model,
@@ -109,11 +112,29 @@ def evaluate(
                     class_name=v.class_name,
                 )
             )
-    proposer = GraspProposer(model, store)
+    return store
+
+
+def evaluate(
+    model,
+    per_object: list[list[View]],
+    experiences_per_instance: int,
+    exclude_own_instance: bool = False,
+    settings: TransferSettings = DEFAULT_SETTINGS,
+) -> tuple[dict[str, float], list[dict]]:
+    """Accuracy per class (and 'overall') with the first n views of each object as experience.
+
+    With ``exclude_own_instance`` a query's own object is left out of the database, so every
+    grasp comes from another instance (the paper's instance-to-instance transfer).
+    """
+    n = experiences_per_instance
+    shared = None if exclude_own_instance else build_store(model, per_object, n)
     records = []
     for views in per_object:
-        for v in views[experiences_per_instance:]:
-            result = proposer.propose(v.depth, v.mask, K)
+        store = shared or build_store(model, per_object, n, skip=views[0].object_id)
+        proposer = GraspProposer(model, store, settings=settings)
+        for v in views[n:]:
+            result = proposer.propose(v.depth, v.mask, HSR_HEAD.K)
             best = result.best
             dt, dr = grasp_error(best.T_cam_grasp, v.T_cam_grasp) if best else (np.inf, np.inf)
             nearest = result.experiences[0] if result.experiences else None
@@ -124,6 +145,7 @@ def evaluate(
                     "correct": bool(dt < 0.05 and dr < 15.0),
                     "translation_error_m": float(dt),
                     "rotation_error_deg": float(dr),
+                    "nearest_object": nearest.object_id if nearest else None,
                     "nearest_class": nearest.class_name if nearest else None,
                     "nearest_distance": result.nearest_distance,
                     "proposals": len(result.proposals),
@@ -151,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--views", type=int, default=12, help="views rendered per instance")
     parser.add_argument("--experiences", default="1,2", help="experiences per instance to test")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--paper-transfer",
+        action="store_true",
+        help="the paper's transfer: rotation from the ROI's correspondences, full ICP",
+    )
     parser.add_argument("--json", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
@@ -162,20 +189,30 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.classes.split(",")
         for i in args.instances.split(",")
     ]
+    settings = DEFAULT_SETTINGS
+    if args.paper_transfer:
+        settings = TransferSettings(rotation_region="roi", trim=0.0, icp_mode="full")
     t0 = time.perf_counter()
     per_object = render_views(objects, args.views, args.seed)
-    report: dict = {"model": str(args.model), "views_per_instance": args.views, "results": {}}
-    for n in (int(x) for x in args.experiences.split(",")):
-        accuracy, records = evaluate(model, per_object, n)
-        ms = [r["ms"] for r in records]
-        report["results"][str(n)] = {
-            "accuracy": accuracy,
-            "queries": len(records),
-            "median_ms_per_query": float(np.median(ms)),
-            "records": records,
-        }
-        table = "  ".join(f"{k} {v:.3f}" for k, v in accuracy.items())
-        print(f"{n} experience(s) per instance: {table}  ({len(records)} queries)")
+    report: dict = {
+        "model": str(args.model),
+        "views_per_instance": args.views,
+        "transfer": dataclasses.asdict(settings),
+        "results": {},
+    }
+    for exclude in (False, True):
+        setting = "other_instances_only" if exclude else "all_instances"
+        report["results"][setting] = {}
+        for n in (int(x) for x in args.experiences.split(",")):
+            accuracy, records = evaluate(model, per_object, n, exclude, settings)
+            report["results"][setting][str(n)] = {
+                "accuracy": accuracy,
+                "queries": len(records),
+                "median_ms_per_query": float(np.median([r["ms"] for r in records])),
+                "records": records,
+            }
+            table = "  ".join(f"{k} {v:.3f}" for k, v in accuracy.items())
+            print(f"{setting}, {n} experience(s) per instance: {table}  ({len(records)} queries)")
     report["seconds"] = time.perf_counter() - t0
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
