@@ -4,7 +4,9 @@
 
 Generates configs/data/smoke.py's dataset (320 views of 8 procedural objects), benchmarks data
 generation on it, writes a contact sheet, and trains configs/train/smoke.py for a minute (it
-generates its own 64 px data). Later stages (grasp transfer, trials) join here as they land.
+generates its own 64 px data); then, with the bundled model (models/small.npz), stores one
+rendered view of each of four unseen objects as an experience and proposes grasps for new views
+of them (``proposal-<class>.png`` and ``.json``). Later stages (trials) join here as they land.
 """
 
 from __future__ import annotations
@@ -58,7 +60,64 @@ def main() -> int:
     for key, value in sorted(metrics.items()):
         print(f"  {key:34s} {value:10.4f}")
     print(f"tensorboard --logdir {out / 'train' / 'tb'}")
+    propose_from_experience(out)
     return 0
+
+
+def propose_from_experience(out: Path) -> None:
+    """Grasps from experience with the bundled model: a database of one view per object, then
+    a proposal for a new view of each (the accuracy at scale: ``python -m dgcmjax.offline``)."""
+    import shutil
+
+    from dgcmjax.clustering import grasp_error
+    from dgcmjax.drawing import proposal_sheet
+    from dgcmjax.experience import build_group
+    from dgcmjax.experience_db import ExperienceDB
+    from dgcmjax.inference import load_model, model_fingerprint
+    from dgcmjax.offline import render_views
+    from dgcmjax.propose import result_json
+    from dgcmjax.proposer import GraspProposer
+    from render.camera import HSR_HEAD
+    from render.objects import make_procedural
+    from render.preprocess import preprocess
+
+    model_path = REPO / "models" / "small.npz"
+    model = load_model(model_path)
+    objects = [make_procedural(name, 5, seed=0) for name in ("can", "mug", "cup", "bottle")]
+    views = render_views(objects, views=2, seed=0)
+    shutil.rmtree(out / "experiences", ignore_errors=True)
+    size = model.config.crop_size
+    with ExperienceDB.create(
+        out / "experiences", model_fingerprint(model_path), model.config.descriptor_dim, size
+    ) as db:
+        for stored, _ in views:
+            crop = preprocess(stored.depth, stored.mask, HSR_HEAD.K, size=size)
+            db.add_group(
+                build_group(
+                    model,
+                    crop,
+                    stored.T_cam_grasp,
+                    stored.width,
+                    depth=stored.depth,
+                    image_mask=stored.mask,
+                    object_id=stored.object_id,
+                    class_name=stored.class_name,
+                )
+            )
+        print(f"experience database: {len(db)} rows in {out / 'experiences'}")
+        proposer = GraspProposer(model, db)
+        for _, query in views:
+            result = proposer.propose(query.depth, query.mask, HSR_HEAD.K)
+            dt, dr = grasp_error(result.best.T_cam_grasp, query.T_cam_grasp)
+            ms = sum(result.timings_ms.values())
+            print(
+                f"  new view of {query.object_id}: nearest {result.experiences[0].object_id}, "
+                f"grasp off the annotation by {dt * 100:.1f} cm / {dr:.1f} deg ({ms:.0f} ms)"
+            )
+            name = f"proposal-{query.class_name}"
+            proposal_sheet(result).save(out / f"{name}.png")
+            (out / f"{name}.json").write_text(json.dumps(result_json(result), indent=1))
+    print(f"proposal pictures: {out}/proposal-*.png")
 
 
 if __name__ == "__main__":
