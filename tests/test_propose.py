@@ -175,3 +175,42 @@ def test_top_grasp_is_the_across_body_one():
     mug = make_procedural("mug", 0, seed=3)
     grasp = top_grasp(mug)
     assert grasp.kind == "top" and grasp.width > 0.05  # not the rim pinch
+
+
+def test_remember_then_propose_from_the_command_line(tmp_path, views, capsys):
+    from dgcmjax import remember
+
+    stored, query = views[1][0], views[1][2]  # two views of the mug
+    np.save(tmp_path / "depth.npy", stored.depth)
+    np.save(tmp_path / "mask.npy", stored.mask)
+    grasp = {"T_cam_grasp": stored.T_cam_grasp.tolist(), "width": stored.width}
+    (tmp_path / "grasp.json").write_text(json.dumps(grasp))
+    db = tmp_path / "db"
+    K = HSR_HEAD
+    intrinsics = f"{K.fx},{K.fy},{K.cx},{K.cy}"
+    args = [
+        "--model",
+        str(BUNDLED_MODEL),
+        "--db",
+        str(db),
+        "--depth",
+        str(tmp_path / "depth.npy"),
+        "--mask",
+        str(tmp_path / "mask.npy"),
+        "--intrinsics",
+        intrinsics,
+    ]
+    assert (
+        remember.main([*args, "--grasp", str(tmp_path / "grasp.json"), "--class-name", "mug"]) == 0
+    )
+    (tmp_path / "bad.json").write_text('{"width": 0.05}')
+    assert remember.main([*args, "--grasp", str(tmp_path / "bad.json")]) == 2
+    assert "T_cam_grasp" in capsys.readouterr().err
+    with ExperienceDB.open(db) as opened:
+        assert len(opened) == 5 and opened.get(1).class_name == "mug"
+    np.save(tmp_path / "depth.npy", query.depth)
+    np.save(tmp_path / "mask.npy", query.mask)
+    assert propose.main([*args, "--json", str(tmp_path / "out.json")]) == 0
+    best = np.array(json.loads((tmp_path / "out.json").read_text())["grasps"][0]["T_cam_grasp"])
+    dt, dr = grasp_error(best, query.T_cam_grasp)
+    assert dt < 0.05 and dr < 15

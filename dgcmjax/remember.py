@@ -1,0 +1,104 @@
+"""Store a grasp on your own depth image as an experience (creates the database if absent).
+
+    python -m dgcmjax.remember --model models/small.npz --db DIR --depth depth.png \\
+        --mask mask.png --intrinsics fx,fy,cx,cy --grasp grasp.json [--class-name mug]
+
+``grasp.json``: ``{"T_cam_grasp": 4x4 (camera frame, OpenCV axes, metres; gripper z = approach,
+x = closing), "width": metres}``. The view is preprocessed as every input is, encoded, and stored
+with its four in-plane-rotated duplicates in one transaction (``python -m dgcmjax.experience_db
+list DIR`` shows it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dgcmjax.image_io import InputFileError, parse_intrinsics, read_image
+from render.preprocess import PreprocessError
+
+
+def read_grasp(path: str | Path) -> tuple[np.ndarray, float]:
+    """(T_cam_grasp (4, 4), width) of a grasp JSON file."""
+    path = Path(path)
+    try:
+        spec = json.loads(path.read_text())
+        T = np.asarray(spec["T_cam_grasp"], dtype=np.float64)
+        width = float(spec["width"])
+    except FileNotFoundError:
+        raise InputFileError(f"grasp file {path} does not exist") from None
+    except (ValueError, KeyError, TypeError) as error:
+        raise InputFileError(
+            f'grasp file {path} needs {{"T_cam_grasp": 4x4, "width": metres}}: {error}'
+        ) from None
+    if T.shape != (4, 4):
+        raise InputFileError(f"grasp file {path}: T_cam_grasp must be 4x4, got {T.shape}")
+    return T, width
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dgcmjax.remember",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--db", required=True)
+    parser.add_argument("--depth", required=True)
+    parser.add_argument("--mask", required=True)
+    parser.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy in pixels")
+    parser.add_argument("--grasp", required=True, help="JSON with T_cam_grasp and width")
+    parser.add_argument("--class-name", default=None)
+    parser.add_argument("--object-id", default=None)
+    parser.add_argument("--source", default="annotation")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+
+    from dgcmjax.experience import build_group
+    from dgcmjax.experience_db import DB_FILE, ExperienceDB, ExperienceDBError
+    from dgcmjax.inference import load_model, model_fingerprint
+    from dgcmjax.numpy_model import ModelFileError
+    from render.preprocess import as_metres, preprocess
+
+    try:
+        depth = as_metres(read_image(args.depth, "depth"))
+        mask = read_image(args.mask, "mask").astype(bool)
+        K = parse_intrinsics(args.intrinsics)
+        T, width = read_grasp(args.grasp)
+        model = load_model(args.model)
+        fingerprint = model_fingerprint(args.model)
+        crop = preprocess(depth, mask, K, size=model.config.crop_size)
+        rows = build_group(
+            model,
+            crop,
+            T,
+            width,
+            depth=depth,
+            image_mask=mask,
+            object_id=args.object_id,
+            class_name=args.class_name,
+            source=args.source,
+        )
+        directory = Path(args.db)
+        if (directory / DB_FILE).exists():
+            db = ExperienceDB.open(directory, model_fingerprint=fingerprint)
+        else:
+            cfg = model.config
+            db = ExperienceDB.create(directory, fingerprint, cfg.descriptor_dim, cfg.crop_size)
+        with db:
+            ids = db.add_group(rows)
+            total = len(db)
+    except (InputFileError, PreprocessError, ModelFileError, ExperienceDBError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(
+        f"stored group {ids[0]} ({len(ids)} rows with the rotated duplicates); {total} rows in {args.db}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
