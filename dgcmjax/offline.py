@@ -10,7 +10,7 @@ annotation of every view is the instance's canonical top grasp. For ``n`` experi
 instance, the first ``n`` views of every instance (with their rotated duplicates) form one
 all-class database, and every other view is a query: correct when the best cluster's grasp is
 within 5 cm and 15 degrees (about the gripper's x and y) of the annotation. A second pass leaves
-each query's own instance out of the database (``other_instances_only``: every grasp then comes
+each query's own instance out of the database (``other-instances``: every grasp then comes
 from another instance of the class or from another class).
 """
 
@@ -93,13 +93,14 @@ def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[
     return out
 
 
-def build_store(model, per_object: list[list[View]], n: int, skip: str | None = None):
-    """An in-memory database of the first ``n`` views of every object but ``skip``."""
+def build_store(model, per_object: list[list[View]], n: int, keep=None):
+    """An in-memory database of the first ``n`` views of every object for which ``keep(view)``
+    holds (all when None)."""
     store = MemoryExperiences()
     S = model.config.crop_size
     for views in per_object:
         for v in views[:n]:
-            if v.object_id == skip:
+            if keep is not None and not keep(v):
                 continue
             crop = preprocess(v.depth, v.mask, HSR_HEAD.K, size=S)
             store.add_group(
@@ -115,43 +116,61 @@ def build_store(model, per_object: list[list[View]], n: int, skip: str | None = 
     return store
 
 
+def score_queries(proposer: GraspProposer, views: Sequence[View]) -> list[dict]:
+    """One record per query view: whether the best cluster's grasp meets the offline metric."""
+    records = []
+    for v in views:
+        result = proposer.propose(v.depth, v.mask, HSR_HEAD.K)
+        best = result.best
+        dt, dr = grasp_error(best.T_cam_grasp, v.T_cam_grasp) if best else (np.inf, np.inf)
+        nearest = result.experiences[0] if result.experiences else None
+        records.append(
+            {
+                "object_id": v.object_id,
+                "class_name": v.class_name,
+                "correct": bool(dt < 0.05 and dr < 15.0),
+                "translation_error_m": float(dt),
+                "rotation_error_deg": float(dr),
+                "nearest_object": nearest.object_id if nearest else None,
+                "nearest_class": nearest.class_name if nearest else None,
+                "nearest_distance": result.nearest_distance,
+                "proposals": len(result.proposals),
+                "ms": float(sum(result.timings_ms.values())),
+            }
+        )
+    return records
+
+
+DATABASES = ("all", "other-instances", "same-class")
+
+
 def evaluate(
     model,
     per_object: list[list[View]],
     experiences_per_instance: int,
-    exclude_own_instance: bool = False,
+    database: str = "all",
     settings: TransferSettings = DEFAULT_SETTINGS,
 ) -> tuple[dict[str, float], list[dict]]:
     """Accuracy per class (and 'overall') with the first n views of each object as experience.
 
-    With ``exclude_own_instance`` a query's own object is left out of the database, so every
-    grasp comes from another instance (the paper's instance-to-instance transfer).
+    ``database``: 'all' (one all-class database), 'other-instances' (a query's own object left
+    out, so every grasp comes from another instance: the paper's instance-to-instance transfer),
+    'same-class' (only the query's class: the paper's class-specific database).
     """
+    if database not in DATABASES:
+        raise ValueError(f"database must be one of {DATABASES}, got {database!r}")
     n = experiences_per_instance
-    shared = None if exclude_own_instance else build_store(model, per_object, n)
+    shared = build_store(model, per_object, n) if database == "all" else None
     records = []
     for views in per_object:
-        store = shared or build_store(model, per_object, n, skip=views[0].object_id)
-        proposer = GraspProposer(model, store, settings=settings)
-        for v in views[n:]:
-            result = proposer.propose(v.depth, v.mask, HSR_HEAD.K)
-            best = result.best
-            dt, dr = grasp_error(best.T_cam_grasp, v.T_cam_grasp) if best else (np.inf, np.inf)
-            nearest = result.experiences[0] if result.experiences else None
-            records.append(
-                {
-                    "object_id": v.object_id,
-                    "class_name": v.class_name,
-                    "correct": bool(dt < 0.05 and dr < 15.0),
-                    "translation_error_m": float(dt),
-                    "rotation_error_deg": float(dr),
-                    "nearest_object": nearest.object_id if nearest else None,
-                    "nearest_class": nearest.class_name if nearest else None,
-                    "nearest_distance": result.nearest_distance,
-                    "proposals": len(result.proposals),
-                    "ms": float(sum(result.timings_ms.values())),
-                }
-            )
+        own = views[0]
+        if database == "other-instances":
+            store = build_store(model, per_object, n, lambda v, o=own: v.object_id != o.object_id)
+        elif database == "same-class":
+            store = build_store(model, per_object, n, lambda v, o=own: v.class_name == o.class_name)
+        else:
+            store = shared
+        records += score_queries(GraspProposer(model, store, settings=settings), views[n:])
     by_class: dict[str, list[bool]] = defaultdict(list)
     for r in records:
         by_class[r["class_name"]].append(r["correct"])
@@ -200,11 +219,10 @@ def main(argv: list[str] | None = None) -> int:
         "transfer": dataclasses.asdict(settings),
         "results": {},
     }
-    for exclude in (False, True):
-        setting = "other_instances_only" if exclude else "all_instances"
+    for setting in ("all", "other-instances"):
         report["results"][setting] = {}
         for n in (int(x) for x in args.experiences.split(",")):
-            accuracy, records = evaluate(model, per_object, n, exclude, settings)
+            accuracy, records = evaluate(model, per_object, n, setting, settings)
             report["results"][setting][str(n)] = {
                 "accuracy": accuracy,
                 "queries": len(records),
@@ -221,3 +239,19 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def transfer_matrix(
+    model, per_object: list[list[View]], n: int, settings: TransferSettings = DEFAULT_SETTINGS
+) -> tuple[list[str], np.ndarray]:
+    """(object ids, (M, M) accuracy) with only object a's first ``n`` views as experience
+    (row a) for the queries of object b's remaining views (column b)."""
+    ids = [views[0].object_id for views in per_object]
+    matrix = np.zeros((len(ids), len(ids)))
+    for a, source in enumerate(ids):
+        store = build_store(model, per_object, n, lambda v, s=source: v.object_id == s)
+        proposer = GraspProposer(model, store, settings=settings)
+        for b, views in enumerate(per_object):
+            records = score_queries(proposer, views[n:])
+            matrix[a, b] = np.mean([r["correct"] for r in records]) if records else np.nan
+    return ids, matrix
