@@ -1,0 +1,540 @@
+"""The grasp-trial scene: floor, a 45 cm table, the HSR-like robot facing it, one object on it.
+
+World frame: z up, the floor at z = 0; the robot's home base at the origin facing +x; the table's
+near edge ``SceneConfig.base_clearance`` (0.30 m) beyond the base's edge, its centre on the x axis
+(DESIGN.md 6, the paper's setting). The table is a top slab on four legs, so the base can roll
+under its edge. In the home posture the robot is neutral with the torso raised until the head
+camera is ``camera_distance`` (0.93 m) from the table centre, and the head aims at that centre.
+
+The object rests on the table in a physically settled pose: it is dropped from a few millimetres
+above the table at a random (seeded) place and yaw, optionally lying on its side, and simulated
+until it stops; nothing moves it by hand afterwards. ``Scene.reset(seed)`` does this again (robot
+back home), so many trials run in one process.
+
+Contacts: elliptic friction cones, ``impratio`` 10 and no-slip iterations (DESIGN.md 6, grasp
+pitfalls); the object's contacts have condim 6 (sliding, torsional, rolling friction). Collision
+geometry of the object: MuJoCo collides a mesh geom as its convex hull, and the object is one
+mesh geom, so it collides as the convex hull of its mesh (exact for cans, boxes, bottles, fruit;
+a mug's hull closes its handle, a bowl's and a cup's their cavity, a tape roll's its hole).
+Rendering shows the mesh itself. Mass is ``density * volume`` (the mesh's volume when it is
+watertight, else the hull's), capped at ``max_mass``.
+
+The head camera renders depth through ``render.mjdepth.OffscreenRenderer`` with the Xtion's exact
+pinhole intrinsics (``HEAD_CAMERA_K``, 640 x 480); ``depth_noise`` is an optional sensor noise
+model. Units: metres, radians, seconds; poses are (4, 4) ``T_a_b`` (DESIGN.md 2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from render.mjdepth import OffscreenRenderer, mujoco
+from render.objects import ObjectModel
+from robot.hsr import (
+    BASE_RADIUS,
+    ENV_CONAFFINITY,
+    ENV_CONTYPE,
+    HEAD_CAMERA_K,
+    HEAD_CAMERA_SIZE,
+    HSR,
+    HSRLayout,
+    add_hsr,
+)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Parameters of the scene (metres, kilograms, seconds, radians).
+
+    Attributes:
+        table_size: (depth along x, width along y) of the table top.
+        table_height: height of the table top surface above the floor.
+        base_clearance: distance from the robot base's edge to the table's near edge.
+        object_offset: (x, y) of the object's nominal place relative to the table centre.
+        object_jitter: half-width of the uniform random (x, y) offset added to it.
+        density: object density, kg/m^3.
+        max_mass: cap of the object mass.
+        friction: sliding friction of the object and the table.
+        torsional_friction: the object's torsional friction (metres; condim 6 contacts).
+        rolling_friction: the object's rolling friction (metres).
+        lying_probability: chance that an object of ``lying_classes`` is dropped lying on its side.
+        lying_classes: classes that may lie down.
+        drop_height: gap between the object's lowest point and the table when it is released.
+        settle_speed: linear speed (m/s) below which the object counts as at rest ...
+        settle_angular_speed: ... together with this angular speed (rad/s) ...
+        settle_hold: ... for this long.
+        settle_max_time: give up settling after this much simulated time.
+        timestep: physics time step.
+        impratio: frictional-to-normal impedance ratio (elliptic cones; against slip).
+        noslip_iterations: iterations of the no-slip solver after the main solver.
+        depth_range: (near, far) range of the depth sensor; depth outside reads 0 (no return).
+        camera_distance: the home posture raises the torso until the head camera is this far
+            from the table centre. The paper raised it to about 1 m from the objects; here the
+            arm, which rises twice as fast as the torso, brings the wrist into the camera's view
+            for camera distances from about 0.94 to 1.1 m, so the default stays just below.
+        external_camera_pos: position of the fixed external camera (trial videos).
+        external_camera_target: the point it looks at.
+        offscreen_size: (width, height) of the offscreen buffer; the largest external image.
+    """
+
+    table_size: tuple[float, float] = (0.6, 0.8)
+    table_height: float = 0.45
+    base_clearance: float = 0.30
+    object_offset: tuple[float, float] = (0.0, 0.0)
+    object_jitter: float = 0.03
+    density: float = 400.0
+    max_mass: float = 1.0
+    friction: float = 1.0
+    torsional_friction: float = 0.01
+    rolling_friction: float = 0.002
+    lying_probability: float = 0.0
+    lying_classes: tuple[str, ...] = ("can", "bottle", "box", "jar", "tape")
+    drop_height: float = 0.003
+    settle_speed: float = 2e-3
+    settle_angular_speed: float = 2e-2
+    settle_hold: float = 0.1
+    settle_max_time: float = 3.0
+    timestep: float = 0.002
+    impratio: float = 10.0
+    noslip_iterations: int = 4
+    depth_range: tuple[float, float] = (0.2, 5.0)
+    camera_distance: float = 0.93
+    external_camera_pos: tuple[float, float, float] = (1.45, -1.85, 1.6)
+    external_camera_target: tuple[float, float, float] = (0.45, 0.0, 0.6)
+    offscreen_size: tuple[int, int] = (1280, 960)
+
+    @property
+    def table_center(self) -> np.ndarray:
+        """(3,) centre of the table top surface in the world frame."""
+        x = BASE_RADIUS + self.base_clearance + 0.5 * self.table_size[0]
+        return np.array([x, 0.0, self.table_height])
+
+
+# ------------------------------------------------------------------------------------ geometry
+
+
+def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4,) quaternion of a MuJoCo camera (looking along its -z, y up) at ``pos`` facing
+    ``target``, with the image's horizontal axis level."""
+    forward = np.asarray(target, float) - np.asarray(pos, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    R = np.column_stack([right, up, -forward])
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R.ravel())
+    return quat
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def object_mass(obj: ObjectModel, density: float, max_mass: float) -> float:
+    """Mass in kg of ``obj`` at ``density`` (kg/m^3), capped at ``max_mass``."""
+    mesh = obj.mesh if obj.mesh.is_watertight else obj.mesh.convex_hull
+    return float(min(density * abs(mesh.volume), max_mass))
+
+
+def _env_geom(geom: mujoco.MjsGeom, friction: float) -> mujoco.MjsGeom:
+    geom.contype = ENV_CONTYPE
+    geom.conaffinity = ENV_CONAFFINITY
+    geom.friction = [friction, 0.005, 0.0001]
+    return geom
+
+
+def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSpec, HSRLayout]:
+    """The scene's spec (options, floor, table, robot, object, lights, cameras) and the robot's
+    layout. The object body ``object`` (free joint ``object_free``) has its frame at the canonical
+    object frame, so its pose is ``T_world_obj``."""
+    spec = mujoco.MjSpec()
+    spec.modelname = f"hsr_table_{obj.object_id}"
+    spec.compiler.degree = False  # every angle here is in radians
+    opt = spec.option
+    opt.timestep = config.timestep
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = config.impratio
+    opt.noslip_iterations = config.noslip_iterations
+    spec.stat.extent = 2.0
+    spec.stat.center = (0.5, 0.0, 0.5)
+    spec.visual.map.znear = 0.02 / 2.0  # near plane 2 cm (relative to the extent)
+    spec.visual.map.zfar = 10.0 / 2.0  # far plane 10 m
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = config.offscreen_size
+
+    world = spec.worldbody
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    world.add_light(
+        name="sun",
+        pos=[0.5, -0.5, 3.0],
+        dir=[0.0, 0.2, -1.0],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+    )
+    _env_geom(
+        world.add_geom(
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[4.0, 4.0, 0.05],
+            rgba=[0.55, 0.55, 0.5, 1],
+        ),
+        config.friction,
+    )
+    centre = config.table_center
+    depth, width = config.table_size
+    top = 0.03
+    _env_geom(
+        world.add_geom(
+            name="table_top",
+            type=box,
+            size=[depth / 2, width / 2, top / 2],
+            pos=[centre[0], 0.0, config.table_height - top / 2],
+            rgba=[0.6, 0.45, 0.3, 1],
+        ),
+        config.friction,
+    )
+    leg_h = (config.table_height - top) / 2
+    for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        _env_geom(
+            world.add_geom(
+                name=f"table_leg_{i}",
+                type=box,
+                size=[0.02, 0.02, leg_h],
+                pos=[centre[0] + sx * (depth / 2 - 0.04), sy * (width / 2 - 0.04), leg_h],
+                rgba=[0.45, 0.33, 0.22, 1],
+            ),
+            config.friction,
+        )
+    ext_pos = np.asarray(config.external_camera_pos, float)
+    world.add_camera(
+        name="external",
+        pos=ext_pos.tolist(),
+        quat=_look_at_quat(ext_pos, np.asarray(config.external_camera_target, float)).tolist(),
+        fovy=45.0,
+    )
+
+    layout = add_hsr(spec, base_pose=(0.0, 0.0, 0.0))
+
+    mesh = spec.add_mesh(name="object_mesh")
+    mesh.uservert = np.asarray(obj.mesh.vertices, dtype=np.float64).ravel().tolist()
+    mesh.userface = np.asarray(obj.mesh.faces, dtype=np.int64).ravel().tolist()
+    mesh.inertia = (
+        mujoco.mjtMeshInertia.mjMESH_INERTIA_EXACT
+        if obj.mesh.is_watertight
+        else mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
+    )
+    body = world.add_body(name="object", pos=[centre[0], 0.0, 1.0])
+    body.add_freejoint(name="object_free")
+    geom = _env_geom(
+        body.add_geom(
+            name="object",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname="object_mesh",
+            rgba=[0.2, 0.45, 0.8, 1],
+        ),
+        config.friction,
+    )
+    geom.mass = object_mass(obj, config.density, config.max_mass)
+    # Sliding, torsional and rolling friction: rounded objects stop rolling as real ones do.
+    geom.condim = 6
+    geom.friction = [config.friction, config.torsional_friction, config.rolling_friction]
+    return spec, layout
+
+
+# ------------------------------------------------------------------------------------ noise
+
+
+def depth_noise(
+    depth: np.ndarray,
+    rng: np.random.Generator,
+    sigma_1m: float = 0.0015,
+    dropout: float = 0.01,
+    edge_dropout: float = 0.3,
+) -> np.ndarray:
+    """A structured-light depth noise model: returns a noisy (H, W) float32 copy of ``depth``.
+
+    Gaussian noise with standard deviation ``sigma_1m * z**2`` (metres; z in metres), random
+    dropouts (0) of a fraction ``dropout`` of the pixels, and of a fraction ``edge_dropout`` of the
+    pixels at depth discontinuities (a neighbour more than 2 cm away). Pixels without a return stay
+    0. All randomness comes from ``rng``.
+    """
+    z = np.asarray(depth, dtype=np.float32)
+    out = z + (rng.standard_normal(z.shape) * sigma_1m * z.astype(np.float64) ** 2).astype(
+        np.float32
+    )
+    padded = np.pad(z, 1, mode="edge")
+    edge = np.zeros(z.shape, dtype=bool)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        edge |= np.abs(padded[dy : dy + z.shape[0], dx : dx + z.shape[1]] - z) > 0.02
+    drop = rng.random(z.shape) < np.where(edge, edge_dropout, dropout)
+    out[drop | (z <= 0.0)] = 0.0
+    return out
+
+
+# ------------------------------------------------------------------------------------ scene
+
+
+class SettleError(RuntimeError):
+    """The object could not be brought to rest on the table."""
+
+
+class Scene:
+    """A compiled trial scene with its simulation state.
+
+    Attributes:
+        obj: the object on the table.
+        config: the scene parameters.
+        model, data: MuJoCo model and the simulation's data (physics state).
+        hsr: the robot's ids (``robot.hsr.HSR``).
+        K: (3, 3) intrinsics of the head camera's 640 x 480 image, pixels.
+        seed: the seed of the last ``reset``.
+        rest_pose: (4, 4) ``T_world_obj`` recorded when the object settled.
+    """
+
+    def __init__(self, obj: ObjectModel, seed: int = 0, config: SceneConfig | None = None) -> None:
+        self.obj = obj
+        self.config = config or SceneConfig()
+        spec, layout = build_scene_spec(obj, self.config)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.hsr = HSR(self.model, layout)
+        m = self.model
+        self.object_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
+        self.object_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
+        joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+        self.object_qpos_adr = int(m.jnt_qposadr[joint])
+        self.object_dof_adr = int(m.jnt_dofadr[joint])
+        self.table_geoms = np.array(
+            [
+                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+                for n in ["table_top"] + [f"table_leg_{i}" for i in range(4)]
+            ]
+        )
+        self.floor_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self.external_camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "external")
+        self.K = HEAD_CAMERA_K.copy()
+        self.table_top_z = float(self.config.table_height)
+        # Vertices of the collision hull in the object frame: the object's lowest point.
+        self._hull = np.asarray(obj.mesh.convex_hull.vertices, dtype=np.float64)
+        self._scratch = mujoco.MjData(m)  # for rendering and queries; never the physics state
+        self._renderer: OffscreenRenderer | None = None
+        self._external: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.home_qpos, self.home_ctrl = self._home_posture()
+        self.seed = int(seed)
+        self.rest_pose = np.eye(4)
+        self.reset(seed)
+
+    # -- posture -------------------------------------------------------------------------------
+    def _home_posture(self) -> tuple[np.ndarray, np.ndarray]:
+        """Robot home qpos (nq,) and its controls (nu,): the neutral posture with the torso
+        raised (through the arm lift it follows) until the camera is ``camera_distance`` from
+        the table centre, and the head aimed at that centre (the paper's setting)."""
+        hsr, target = self.hsr, self.config.table_center
+        qpos = hsr.home_qpos(self.model.qpos0)
+        lift_adr, torso_adr = hsr.qpos_adr["arm_lift_joint"], hsr.qpos_adr["torso_lift_joint"]
+
+        def pose_at(lift: float) -> tuple[float, float, float]:
+            qpos[lift_adr], qpos[torso_adr] = lift, 0.5 * lift
+            pan, tilt = self._aim_head(qpos, target)
+            qpos[hsr.qpos_adr["head_pan_joint"]] = pan
+            qpos[hsr.qpos_adr["head_tilt_joint"]] = tilt
+            mujoco.mj_kinematics(self.model, self._scratch)
+            mujoco.mj_camlight(self.model, self._scratch)
+            distance = float(np.linalg.norm(hsr.T_world_camera(self._scratch)[:3, 3] - target))
+            return distance, pan, tilt
+
+        low, high = hsr.wb_lower[3], hsr.wb_upper[3]  # arm lift range
+        for _ in range(30):  # the camera's distance grows with the lift
+            mid = 0.5 * (low + high)
+            if pose_at(mid)[0] < self.config.camera_distance:
+                low = mid
+            else:
+                high = mid
+        lift = 0.5 * (low + high)
+        _, pan, tilt = pose_at(lift)
+        ctrl = hsr.home_ctrl()
+        for name, value in (
+            ("arm_lift_joint", lift),
+            ("head_pan_joint", pan),
+            ("head_tilt_joint", tilt),
+        ):
+            ctrl[hsr.actuator_id[name]] = value
+        return qpos, ctrl
+
+    def _aim_head(self, qpos: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+        """Head (pan, tilt) in radians whose optical axis passes through world point ``target``
+        (Gauss-Newton on the target's normalised image coordinates, on scratch data)."""
+        pan_adr = self.hsr.qpos_adr["head_pan_joint"]
+        tilt_adr = self.hsr.qpos_adr["head_tilt_joint"]
+        d = self._scratch
+        d.qpos[:] = qpos
+
+        def residual(angles: np.ndarray) -> np.ndarray:
+            d.qpos[pan_adr], d.qpos[tilt_adr] = angles
+            mujoco.mj_kinematics(self.model, d)
+            mujoco.mj_camlight(self.model, d)
+            T = self.hsr.T_world_camera(d)
+            p = T[:3, :3].T @ (target - T[:3, 3])
+            return p[:2] / p[2]
+
+        angles = np.array([qpos[pan_adr], qpos[tilt_adr]], dtype=np.float64)
+        for _ in range(20):
+            r = residual(angles)
+            if np.max(np.abs(r)) < 1e-9:
+                break
+            J = np.empty((2, 2))
+            for k in range(2):
+                step = np.zeros(2)
+                step[k] = 1e-6
+                J[:, k] = (residual(angles + step) - r) / 1e-6
+            angles = angles - np.linalg.solve(J, r)
+        return float(angles[0]), float(angles[1])
+
+    # -- reset and settling --------------------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Robot to its home posture, object dropped at a new random pose (from ``seed``) and
+        simulated until it rests. Records ``rest_pose``.
+
+        Raises:
+            SettleError: the object did not come to rest on the table in five drops.
+        """
+        self.seed = int(seed)
+        rng = np.random.default_rng([self.seed, 0x5EED])
+        for _ in range(5):
+            self._drop(rng)
+            if self._settle():
+                self.rest_pose = self.object_pose()
+                return
+        raise SettleError(
+            f"{self.obj.object_id} did not come to rest on the table (seed {self.seed}); "
+            "check its mesh and SceneConfig.settle_* / object_jitter"
+        )
+
+    def _drop(self, rng: np.random.Generator) -> None:
+        cfg = self.config
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = self.home_qpos
+        self.data.ctrl[:] = self.home_ctrl
+        R = _rot_z(rng.uniform(-math.pi, math.pi))
+        if self.obj.class_name in cfg.lying_classes and rng.random() < cfg.lying_probability:
+            R = R @ _rot_x(math.pi / 2)
+        xy = (
+            self.config.table_center[:2]
+            + np.asarray(cfg.object_offset)
+            + rng.uniform(-cfg.object_jitter, cfg.object_jitter, 2)
+        )
+        z = self.table_top_z - float(np.min(self._hull @ R[2])) + cfg.drop_height
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, R.ravel())
+        a = self.object_qpos_adr
+        self.data.qpos[a : a + 3] = (xy[0], xy[1], z)
+        self.data.qpos[a + 3 : a + 7] = quat
+        mujoco.mj_forward(self.model, self.data)
+
+    def _settle(self) -> bool:
+        """Step until the object rests (True) or falls off / times out (False)."""
+        cfg = self.config
+        still, t = 0.0, 0.0
+        chunk = 10
+        while t < cfg.settle_max_time:
+            mujoco.mj_step(self.model, self.data, chunk)
+            t += chunk * cfg.timestep
+            v = self.data.qvel[self.object_dof_adr : self.object_dof_adr + 6]
+            if not np.all(np.isfinite(v)) or self.object_height_above_table() < -0.01:
+                return False
+            if (
+                np.linalg.norm(v[:3]) < cfg.settle_speed
+                and np.linalg.norm(v[3:]) < cfg.settle_angular_speed
+            ):
+                still += chunk * cfg.timestep
+                if still >= cfg.settle_hold:
+                    return self._on_table()
+            else:
+                still = 0.0
+        return False
+
+    def _on_table(self) -> bool:
+        """The object's lowest point is on the table top and its centre above the top's area."""
+        p = self.data.xpos[self.object_body]
+        c = self.config.table_center
+        half = 0.5 * np.asarray(self.config.table_size)
+        inside = abs(p[0] - c[0]) < half[0] and abs(p[1] - c[1]) < half[1]
+        return inside and abs(self.object_height_above_table()) < 0.005
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics ``n`` time steps."""
+        mujoco.mj_step(self.model, self.data, n)
+
+    # -- state queries -------------------------------------------------------------------------
+    def object_pose(self) -> np.ndarray:
+        """(4, 4) ``T_world_obj`` of the object's canonical frame now."""
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self.object_body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self.object_body]
+        return T
+
+    def object_height_above_table(self) -> float:
+        """Height in metres of the object's lowest (collision hull) point above the table top."""
+        T = self.object_pose()
+        return float(np.min(self._hull @ T[2, :3]) + T[2, 3] - self.table_top_z)
+
+    def T_world_camera(self) -> np.ndarray:
+        """(4, 4) pose of the head camera's OpenCV frame (x right, y down, z forward) now."""
+        self._sync_scratch()
+        return self.hsr.T_world_camera(self._scratch)
+
+    def _sync_scratch(self) -> mujoco.MjData:
+        """Scratch data at the simulation's current configuration, positions computed."""
+        d = self._scratch
+        d.qpos[:] = self.data.qpos
+        d.qvel[:] = 0.0
+        mujoco.mj_fwdPosition(self.model, d)
+        mujoco.mj_camlight(self.model, d)
+        return d
+
+    # -- images --------------------------------------------------------------------------------
+    def head_depth(self) -> np.ndarray:
+        """(480, 640) float32 depth in metres along the head camera's optical axis, 0 where
+        nothing is hit or outside ``config.depth_range``. Ideal (noise-free): see ``depth_noise``."""
+        if self._renderer is None:
+            w, h = HEAD_CAMERA_SIZE
+            self._renderer = OffscreenRenderer(self.model, w, h)
+            self._renderer.set_intrinsics(self.hsr.camera_id, self.K)
+        depth = self._renderer.depth(self._sync_scratch(), self.hsr.camera_id)
+        near, far = self.config.depth_range
+        depth[(depth < near) | (depth > far)] = 0.0
+        return depth
+
+    def render_external(self, width: int = 640, height: int = 480) -> np.ndarray:
+        """(height, width, 3) uint8 RGB image from the fixed external camera (robot and table)."""
+        key = (int(width), int(height))
+        renderer = self._external.get(key)
+        if renderer is None:
+            renderer = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            self._external[key] = renderer
+        renderer.update_scene(self._sync_scratch(), camera=self.external_camera)
+        return renderer.render().copy()
+
+    def close(self) -> None:
+        """Free the rendering contexts."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        for renderer in self._external.values():
+            renderer.close()
+        self._external.clear()
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
