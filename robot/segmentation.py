@@ -1,0 +1,389 @@
+"""Object segmentation from a depth image alone (the paper's: RANSAC table plane, points above it).
+
+Steps of :func:`segment_object`:
+
+1. Back-project the valid depth (``min_depth < z < max_depth``, finite) through ``K``.
+2. Planes: Open3D RANSAC (``segment_plane``) on every ``ransac_stride``-th pixel in each image
+   direction, repeated on what is left, up to ``max_planes`` planes that each hold at least
+   ``min_plane_fraction`` of the sampled points.
+3. The table is **the highest large horizontal plane**: among those planes whose normal lies within
+   ``max_tilt_deg`` of the approximate ``up`` direction, the one nearest the camera along its
+   normal (smallest ``d``). A floor seen beyond the table is as horizontal and may be larger, but
+   lies farther below the camera; a box top or a tray is horizontal too, but holds fewer points
+   than ``min_plane_fraction``. The winner is refitted by least squares to all its inliers among
+   the sampled points (twice), so the plane does not depend on RANSAC's minimal sample.
+4. Candidates: full-resolution points between ``min_height`` and ``max_height`` above the table
+   whose projection onto the plane falls inside the convex hull of the table's inliers (plus
+   ``hull_margin``): the robot's own body and whatever stands on the floor beyond the table's
+   edge do not count.
+5. Open3D DBSCAN on at most ``max_cluster_points`` of the candidates (an even pixel subsample);
+   every candidate takes the label of its nearest clustered point within ``dbscan_eps``. The object
+   is the **largest** cluster (``pick='largest'``, the default: the paper's scenes hold one object,
+   and small clusters are table clutter or depth noise) or the cluster whose centroid projects
+   nearest the image centre (``pick='centre'``: the head looks at the object), among clusters of
+   at least ``min_object_points`` points.
+
+The mask is full resolution. Points within ``min_height`` (1 cm) of the table are never in it:
+the object's bottom centimetre is lost to the contact band.
+
+Frames and units: OpenCV camera frame, metres. A plane is ``(a, b, c, d)`` with
+``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit normal pointing towards the camera, so ``d > 0``
+is the camera's distance from the plane and ``n . p + d`` a point's height above it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from render.camera import pixel_rays
+
+MIN_DEPTH_M = 0.2  # HSR head camera's range (DESIGN.md section 6)
+MAX_DEPTH_M = 3.0  # working range: farther returns are ignored
+HSR_UP = (0.0, -1.0, 0.0)  # the image's up; HSR's neutral head tilt (-0.675 rad) is 39 deg from it
+
+
+class SegmentationError(ValueError):
+    """The depth image gives no object: the message names what is missing."""
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """One object segmented from a depth image.
+
+    Attributes:
+        mask: (H, W) bool the object's pixels (full resolution).
+        plane: (4,) float64 table plane ``(a, b, c, d)``, unit normal towards the camera, camera
+            frame, metres.
+        points: (N, 3) float64 camera-frame points of the mask's pixels, metres.
+        table_inliers: full-resolution pixels within ``plane_threshold`` of the table plane.
+        planes_found: planes RANSAC extracted (table, floor, walls, ...).
+        candidates: points above the table and within its extent, before clustering.
+        cluster_sizes: points of every DBSCAN cluster, largest first (noise excluded).
+    """
+
+    mask: np.ndarray
+    plane: np.ndarray
+    points: np.ndarray
+    table_inliers: int
+    planes_found: int
+    candidates: int
+    cluster_sizes: tuple[int, ...]
+
+    @property
+    def clusters(self) -> int:
+        """Number of DBSCAN clusters found among the candidates."""
+        return len(self.cluster_sizes)
+
+
+def height_above(points: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """(N,) signed heights in metres of (N, 3) camera-frame points above ``plane`` (4,)."""
+    return points @ plane[:3] + plane[3]
+
+
+def oriented_plane(normal: np.ndarray, d: float) -> np.ndarray:
+    """(4,) plane with a unit normal pointing towards the camera (the origin on its positive
+    side)."""
+    n = np.asarray(normal, dtype=np.float64)
+    scale = np.linalg.norm(n)
+    plane = np.append(n, d) / scale
+    return -plane if plane[3] < 0 else plane
+
+
+def fit_plane(points: np.ndarray) -> np.ndarray:
+    """(4,) least-squares plane (smallest principal axis through the centroid) of (N, 3) points,
+    oriented towards the camera."""
+    centroid = points.mean(axis=0)
+    centred = points - centroid
+    _, vectors = np.linalg.eigh(centred.T @ centred)  # eigenvalues ascending
+    normal = vectors[:, 0]
+    return oriented_plane(normal, -float(normal @ centroid))
+
+
+def valid_points(
+    depth: np.ndarray, K: np.ndarray, min_depth: float, max_depth: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) bool valid pixels and (H, W, 3) float64 camera-frame points (metres) of ``depth``."""
+    finite = np.isfinite(depth)
+    z = np.where(finite, depth, 0.0).astype(np.float64)
+    valid = finite & (z > min_depth) & (z < max_depth)
+    return valid, pixel_rays(K, *depth.shape) * z[..., None]
+
+
+def _cloud(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
+
+
+def ransac_planes(
+    points: np.ndarray,
+    *,
+    threshold: float,
+    iterations: int,
+    max_planes: int,
+    min_inliers: int,
+    seed: int,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Planes found one after another by Open3D RANSAC, each on the points the previous left.
+
+    Args:
+        points: (N, 3) camera-frame points, metres.
+        threshold: inlier distance, metres. iterations: RANSAC iterations a plane.
+        max_planes: most planes to extract. min_inliers: a plane with fewer inliers ends the
+            search. seed: Open3D's global random seed, set before each plane.
+
+    Returns:
+        [(plane (4,) oriented towards the camera, inlier indices into ``points``)], in the order
+        found (largest first, as RANSAC takes the best plane each time).
+    """
+    import open3d as o3d
+
+    remaining = np.arange(len(points))
+    planes: list[tuple[np.ndarray, np.ndarray]] = []
+    while len(planes) < max_planes and len(remaining) >= max(min_inliers, 3):
+        o3d.utility.random.seed(seed + len(planes))
+        model, inliers = _cloud(points[remaining]).segment_plane(threshold, 3, iterations)
+        inliers = np.asarray(inliers, dtype=np.int64)
+        if len(inliers) < min_inliers:
+            break
+        model = np.asarray(model, dtype=np.float64)
+        planes.append((oriented_plane(model[:3], float(model[3])), remaining[inliers]))
+        remaining = np.delete(remaining, inliers)
+    return planes
+
+
+def choose_table(
+    planes: list[tuple[np.ndarray, np.ndarray]], up: np.ndarray, max_tilt_deg: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The highest horizontal plane: normal within ``max_tilt_deg`` of ``up`` (3,), smallest
+    ``d`` (nearest the camera). None when no plane is horizontal."""
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    cos_tilt = np.cos(np.radians(max_tilt_deg))
+    horizontal = [p for p in planes if p[0][:3] @ up >= cos_tilt]
+    return min(horizontal, key=lambda p: p[0][3]) if horizontal else None
+
+
+def refine_plane(
+    plane: np.ndarray, points: np.ndarray, threshold: float, rounds: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares refit of ``plane`` (4,) to the (N, 3) points within ``threshold`` of it,
+    ``rounds`` times. Returns the plane and the (N,) bool inliers of the last one."""
+    inliers = np.abs(height_above(points, plane)) < threshold
+    for _ in range(rounds):
+        if inliers.sum() < 3:
+            break
+        plane = fit_plane(points[inliers])
+        inliers = np.abs(height_above(points, plane)) < threshold
+    return plane, inliers
+
+
+def plane_basis(plane: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal in-plane axes of ``plane`` (4,)."""
+    n = plane[:3]
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(n, e1)])
+
+
+def inside_table(
+    points: np.ndarray, table_points: np.ndarray, plane: np.ndarray, margin: float
+) -> np.ndarray:
+    """(N,) bool: (N, 3) points whose projection onto ``plane`` lies inside the convex hull of the
+    projected (M, 3) ``table_points``, grown by ``margin`` metres."""
+    basis = plane_basis(plane)
+    table_2d = table_points @ basis
+    try:
+        hull = ConvexHull(table_2d)
+    except QhullError:
+        return np.zeros(len(points), dtype=bool)
+    equations = hull.equations  # (F, 3): unit outward normal, offset; inside when <= 0
+    distance = (points @ basis) @ equations[:, :2].T + equations[:, 2]
+    return (distance <= margin).all(axis=1)
+
+
+def even_subsample(count: int, limit: int) -> np.ndarray:
+    """Indices of at most ``limit`` of ``count`` items, evenly spaced (deterministic)."""
+    if count <= limit:
+        return np.arange(count)
+    return np.linspace(0, count - 1, limit).round().astype(np.int64)
+
+
+def dbscan_labels(points: np.ndarray, eps: float, min_points: int, max_points: int) -> np.ndarray:
+    """(N,) int cluster labels of (N, 3) points (-1 = noise), by Open3D DBSCAN on at most
+    ``max_points`` of them; the others take their nearest clustered point's label within
+    ``eps`` metres."""
+    subset = even_subsample(len(points), max_points)
+    labels_subset = np.asarray(_cloud(points[subset]).cluster_dbscan(eps, min_points))
+    if len(subset) == len(points):
+        return labels_subset
+    clustered = labels_subset >= 0
+    if not clustered.any():
+        return np.full(len(points), -1)
+    distance, nearest = cKDTree(points[subset][clustered]).query(points, distance_upper_bound=eps)
+    labels = np.full(len(points), -1)
+    found = np.isfinite(distance)
+    labels[found] = labels_subset[clustered][nearest[found]]
+    return labels
+
+
+def pick_cluster(
+    labels: np.ndarray,
+    points: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    pick: str,
+    min_points: int,
+) -> int | None:
+    """Label of the object cluster among clusters of at least ``min_points``: the largest
+    (``pick='largest'``) or the one whose centroid projects nearest the image centre
+    (``pick='centre'``); None when no cluster is large enough."""
+    ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
+    ids = ids[sizes >= min_points]
+    if len(ids) == 0:
+        return None
+    if pick == "largest":
+        return int(ids[np.argmax([np.sum(labels == i) for i in ids])])
+    height, width = image_size
+    centre = np.array([width / 2, height / 2])
+
+    def offset(label: int) -> float:
+        c = points[labels == label].mean(axis=0)
+        uv = (K @ c)[:2] / c[2]
+        return float(np.linalg.norm(uv - centre))
+
+    return int(min(ids, key=offset))
+
+
+def _check_inputs(depth: np.ndarray, K: np.ndarray, pick: str) -> tuple[np.ndarray, np.ndarray]:
+    depth = np.asarray(depth)
+    K = np.asarray(K, dtype=np.float64)
+    if depth.ndim != 2:
+        raise SegmentationError(f"depth must be an (H, W) image in metres, got shape {depth.shape}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise SegmentationError(
+            f"depth must be float metres (0 = no return), got dtype {depth.dtype}; "
+            "divide uint16 millimetres by 1000"
+        )
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise SegmentationError(f"K must be a (3, 3) pinhole matrix, got {K.tolist()}")
+    if pick not in ("largest", "centre"):
+        raise SegmentationError(f"pick must be 'largest' or 'centre', got {pick!r}")
+    return depth, K
+
+
+def segment_object(
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    rng_seed: int = 0,
+    min_depth: float = MIN_DEPTH_M,
+    max_depth: float = MAX_DEPTH_M,
+    up: tuple[float, float, float] = HSR_UP,
+    max_tilt_deg: float = 60.0,
+    ransac_stride: int = 4,
+    plane_threshold: float = 0.01,
+    ransac_iterations: int = 500,
+    max_planes: int = 3,
+    min_plane_fraction: float = 0.08,
+    min_height: float = 0.01,
+    max_height: float = 0.5,
+    hull_margin: float = 0.01,
+    dbscan_eps: float = 0.02,
+    dbscan_min_points: int = 10,
+    max_cluster_points: int = 1500,
+    min_object_points: int = 50,
+    pick: str = "largest",
+) -> Segmentation:
+    """Segment the object standing on the table in a depth image (module docstring).
+
+    Args:
+        depth: (H, W) float depth in metres, 0 (or NaN) where there is no return.
+        K: (3, 3) intrinsics of ``depth``.
+        rng_seed: Open3D RANSAC's seed (results are reproducible for a given seed).
+        min_depth, max_depth: working range of depths, metres.
+        up: approximate camera-frame up (3,); the table's normal must lie within
+            ``max_tilt_deg`` of it (the default accepts head tilts down to 60 degrees).
+        ransac_stride: RANSAC sees every ``ransac_stride``-th pixel in each direction.
+        plane_threshold: plane inlier distance, metres.
+        ransac_iterations: RANSAC iterations a plane. max_planes: planes extracted at most.
+        min_plane_fraction: a plane needs this fraction of the sampled points.
+        min_height, max_height: object points lie this high above the table, metres.
+        hull_margin: the table's extent (convex hull of its inliers) grown by this, metres.
+        dbscan_eps, dbscan_min_points: DBSCAN's neighbourhood radius (metres) and density.
+        max_cluster_points: DBSCAN runs on at most this many candidates (even subsample).
+        min_object_points: the smallest cluster that counts as an object (full resolution).
+        pick: 'largest' or 'centre' (module docstring).
+
+    Returns:
+        the :class:`Segmentation`.
+
+    Raises:
+        SegmentationError: bad input, no valid depth, no plane, no horizontal plane, nothing above
+            the table, or no cluster large enough (the message says which and what to try).
+    """
+    depth, K = _check_inputs(depth, K, pick)
+    valid, cloud = valid_points(depth, K, min_depth, max_depth)
+    if valid.sum() < 3:
+        raise SegmentationError(
+            f"no valid depth: {int(valid.sum())} pixels in the working range "
+            f"{min_depth}-{max_depth} m (all zero, NaN or out of range?)"
+        )
+    sampled = np.zeros_like(valid)
+    sampled[::ransac_stride, ::ransac_stride] = True
+    sample_points = cloud[valid & sampled]
+    planes = ransac_planes(
+        sample_points,
+        threshold=plane_threshold,
+        iterations=ransac_iterations,
+        max_planes=max_planes,
+        min_inliers=max(int(min_plane_fraction * len(sample_points)), 3),
+        seed=rng_seed,
+    )
+    if not planes:
+        raise SegmentationError(
+            f"no plane found: RANSAC found no plane holding {min_plane_fraction:.0%} of "
+            f"{len(sample_points)} sampled points (threshold {plane_threshold} m)"
+        )
+    table = choose_table(planes, np.asarray(up), max_tilt_deg)
+    if table is None:
+        normals = ", ".join(np.array2string(p[0][:3], precision=2) for p in planes)
+        raise SegmentationError(
+            f"no horizontal plane: {len(planes)} planes found (normals {normals}), none within "
+            f"{max_tilt_deg} degrees of up {tuple(up)}; pass the camera's up direction"
+        )
+    plane, sample_inliers = refine_plane(table[0], sample_points, plane_threshold)
+    points = cloud[valid]
+    height = height_above(points, plane)
+    inliers = np.abs(height) < plane_threshold
+    above = (height > min_height) & (height < max_height)
+    above[above] = inside_table(points[above], sample_points[sample_inliers], plane, hull_margin)
+    if not above.any():
+        raise SegmentationError(
+            f"nothing above the table: no point {min_height}-{max_height} m above the table "
+            f"plane within its extent ({int(inliers.sum())} table pixels)"
+        )
+    labels = dbscan_labels(points[above], dbscan_eps, dbscan_min_points, max_cluster_points)
+    _, sizes = np.unique(labels[labels >= 0], return_counts=True)
+    chosen = pick_cluster(labels, points[above], K, depth.shape, pick, min_object_points)
+    if chosen is None:
+        raise SegmentationError(
+            f"nothing above the table: {int(above.sum())} points above it, but no DBSCAN cluster "
+            f"of {min_object_points} or more (eps {dbscan_eps} m); clusters: {sorted(sizes)[::-1]}"
+        )
+    object_points = np.zeros(len(points), dtype=bool)
+    object_points[np.flatnonzero(above)[labels == chosen]] = True
+    mask = np.zeros(depth.shape, dtype=bool)
+    mask[valid] = object_points
+    return Segmentation(
+        mask=mask,
+        plane=plane,
+        points=points[object_points],
+        table_inliers=int(inliers.sum()),
+        planes_found=len(planes),
+        candidates=int(above.sum()),
+        cluster_sizes=tuple(int(s) for s in sorted(sizes, reverse=True)),
+    )
