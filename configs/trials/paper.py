@@ -1,0 +1,31 @@
+"""The paper's robot protocol (Table 2) in simulation: 7 classes x 3 instances x 5 poses."""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    # Trial targets: class names (instances below) or PATH:CLASS mesh files, as the data config.
+    c.objects = "box,can,bottle,mug,cup,bowl,clamp"
+    c.target_instances = (
+        5,
+        6,
+        7,
+    )  # never trained on (configs/data/small.py renders 0-5, holds out 5)
+    c.poses_per_object = 5  # random stable poses per target; the same seeds for every method
+    c.library_seed = 0  # procedural library seed (the bundled model's data used 0)
+    c.seed = 0  # trial seeds derive from it
+    c.depth_noise = False  # add the head camera's noise model to every observation
+    c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
+    # Prior experience for dgcm / fused: annotated views of other instances (never targets).
+    c.experience_instances = (0, 1, 2)
+    c.experience_views = 2  # annotated head-camera views stored per experience instance
+    # Offline experiments (evaluate.py offline): head-camera views with canonical top grasps.
+    c.offline_objects = "can,mug,cup,bottle"
+    # Incremental learning (evaluate.py incremental): classes absent from the database.
+    c.incremental_objects = "pitcher,jar,tape"
+    c.incremental_instances = (5,)
+    c.incremental_attempts = 12
+    c.incremental_baseline = "antipodal"
+    c.switch_distance = 0.9  # use DGCM-Net once the nearest feature distance is below this
+    return c

@@ -1,0 +1,161 @@
+"""Grasp proposal methods for trials: ``dgcm``, ``antipodal``, ``heightmap`` and ``fused``.
+
+Every method maps one observation (head-camera depth, intrinsics, the segmentation) to
+:class:`robot.baselines.Candidate` grasps in the camera frame, best first:
+
+- ``dgcm``: DGCM-Net proposals from the experience database, clustered as the paper
+  (:class:`dgcmjax.proposer.GraspProposer`; a cluster's score is its summed score).
+- ``antipodal``: the GPD-like baseline (:func:`robot.baselines.antipodal_grasps`), clustered.
+- ``heightmap``: the HAF-like baseline (:func:`robot.baselines.heightmap_grasps`).
+- ``fused``: ``antipodal`` rescored with DGCM-Net's experience by the paper's rule
+  (:func:`dgcmjax.clustering.fuse_scores`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dgcmjax.clustering import fuse_scores
+from render.preprocess import surface_normals
+from robot.baselines import Candidate, antipodal_grasps, heightmap_grasps
+from robot.segmentation import Segmentation
+
+METHODS = ("dgcm", "antipodal", "heightmap", "fused")
+
+
+@dataclass
+class Observation:
+    """What a method sees: depth (H, W) metres, K (3, 3), and the object's segmentation."""
+
+    depth: np.ndarray
+    K: np.ndarray
+    segmentation: Segmentation
+
+
+@dataclass
+class Proposals:
+    """A method's answer: candidates best first, plus what DGCM-Net measured (if it ran).
+
+    Attributes:
+        candidates: camera-frame grasps, best first.
+        nearest_distance: ||f_i - f_e|| of the nearest experience (inf when none / not used).
+        timings_ms: milliseconds per stage.
+    """
+
+    candidates: list[Candidate]
+    nearest_distance: float = float("inf")
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    source: str = ""  # the method whose candidates these are (the incremental method switches)
+
+
+def object_normals(observation: Observation) -> np.ndarray:
+    """(N, 3) unit normals of the segmented points (the mask's pixels in row-major order)."""
+    seg = observation.segmentation
+    return surface_normals(observation.depth, seg.mask, observation.K)[seg.mask].astype(np.float64)
+
+
+class DgcmMethod:
+    """DGCM-Net proposals from an experience store (``knn`` + ``get_many``)."""
+
+    name = "dgcm"
+
+    def __init__(self, model, store) -> None:
+        from dgcmjax.proposer import GraspProposer
+
+        self.proposer = GraspProposer(model, store)
+        self.last = None  # the last ProposalResult (raw proposals for fusion, drawing)
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        seg = observation.segmentation
+        result = self.proposer.propose(observation.depth, seg.mask, observation.K)
+        self.last = result
+        candidates = [
+            Candidate(c.T_cam_grasp, c.width, c.score, kind="dgcm", support=len(c.members))
+            for c in result.clusters
+        ]
+        return Proposals(candidates, result.nearest_distance, dict(result.timings_ms), "dgcm")
+
+
+class AntipodalMethod:
+    name = "antipodal"
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        seg = observation.segmentation
+        candidates = antipodal_grasps(seg.points, object_normals(observation), seg.plane, rng=rng)
+        return Proposals(candidates, source="antipodal")
+
+
+class HeightmapMethod:
+    name = "heightmap"
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        seg = observation.segmentation
+        return Proposals(heightmap_grasps(seg.points, seg.plane), source="heightmap")
+
+
+class FusedMethod:
+    """``antipodal`` candidates rescored by DGCM-Net's proposals (GPD + DGCM-Net)."""
+
+    name = "fused"
+
+    def __init__(self, dgcm: DgcmMethod) -> None:
+        self.dgcm = dgcm
+        self.antipodal = AntipodalMethod()
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        base = self.antipodal.propose(observation, rng)
+        experience = self.dgcm.propose(observation, rng)
+        raw = self.dgcm.last.proposals
+        if not base.candidates:
+            return Proposals([], experience.nearest_distance, experience.timings_ms, "fused")
+        scores = fuse_scores(
+            [c.T_cam_grasp for c in base.candidates],
+            [c.score for c in base.candidates],
+            [p.T_cam_grasp for p in raw],
+            [p.score for p in raw],
+        )
+        order = np.argsort(-scores, kind="stable")
+        fused = [
+            Candidate(
+                base.candidates[k].T_cam_grasp,
+                base.candidates[k].width,
+                float(scores[k]),
+                kind=f"fused-{base.candidates[k].kind}",
+                support=base.candidates[k].support,
+            )
+            for k in order
+        ]
+        return Proposals(fused, experience.nearest_distance, experience.timings_ms, "fused")
+
+
+class IncrementalMethod:
+    """The paper's incremental rule: DGCM-Net once its nearest experience is nearer than
+    ``switch_distance`` (and it proposes something), the baseline otherwise."""
+
+    name = "incremental"
+
+    def __init__(self, dgcm: DgcmMethod, baseline, switch_distance: float) -> None:
+        self.dgcm, self.baseline, self.switch_distance = dgcm, baseline, switch_distance
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        experience = self.dgcm.propose(observation, rng)
+        if experience.nearest_distance < self.switch_distance and experience.candidates:
+            return experience
+        base = self.baseline.propose(observation, rng)
+        base.nearest_distance = experience.nearest_distance
+        return base
+
+
+def make_method(name: str, model=None, store=None):
+    """The method ``name`` (one of ``METHODS``); ``dgcm`` and ``fused`` need a model and store."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
+    if name in ("dgcm", "fused") and (model is None or store is None):
+        raise ValueError(f"method {name!r} needs a model (--model) and an experience database")
+    if name == "dgcm":
+        return DgcmMethod(model, store)
+    if name == "fused":
+        return FusedMethod(DgcmMethod(model, store))
+    return AntipodalMethod() if name == "antipodal" else HeightmapMethod()

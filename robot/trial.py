@@ -1,0 +1,159 @@
+"""One simulated grasp trial, decided by physics (the paper's robot protocol).
+
+1. The scene is reset: robot neutral, the object dropped in a random stable pose and settled.
+2. The head camera's depth is rendered (optionally with sensor noise).
+3. The object is segmented from the depth alone (RANSAC table plane, points above it, cluster).
+4. The method proposes grasps; candidates wider than the hand, unreachable by whole-body IK, or
+   whose hand collides with the table or object at the grasp or pre-grasp are passed over, best
+   first, up to ``max_candidates``.
+5. The first feasible one is executed (pre-grasp 0.2 m back, straight approach, close with
+   limited force, lift 5 cm, hold) and judged: fingers not closed fully and the object held.
+
+Every failure has a reason: 'no-proposal' (segmentation or method found nothing), 'unreachable',
+'collision', 'missed', 'slipped', 'unstable', 'error'. Nothing raises out of a trial.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from render.objects import MAX_GRASP_WIDTH
+from robot.execution import check_grasp, execute_grasp
+from robot.methods import Observation
+from robot.scene import Scene, depth_noise
+from robot.segmentation import SegmentationError, segment_object
+
+DEFAULT_MAX_CANDIDATES = 10
+
+
+@dataclass
+class TrialRecord:
+    """What one trial did, JSON-ready (metres, seconds, camera/world frames as named)."""
+
+    trial_id: str
+    method: str
+    object_id: str
+    class_name: str
+    pose_index: int
+    seed: int
+    success: bool
+    reason: str
+    candidates: int = 0
+    tried: int = 0
+    proposer: str = ""
+    nearest_distance: float | None = None
+    width: float | None = None
+    T_world_grasp: list | None = None
+    finger_gap_m: float | None = None
+    lifted_m: float | None = None
+    detail: str = ""
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def observe(scene: Scene, noise_seed: int | None) -> np.ndarray:
+    """(480, 640) float32 head-camera depth, with the sensor noise model when seeded."""
+    depth = scene.head_depth()
+    if noise_seed is not None:
+        depth = depth_noise(depth, np.random.default_rng(noise_seed))
+    return depth
+
+
+def run_trial(
+    scene: Scene,
+    method,
+    trial_id: str,
+    pose_index: int,
+    seed: int,
+    *,
+    noise: bool = False,
+    max_candidates: int = DEFAULT_MAX_CANDIDATES,
+    observer: Callable[[str], None] | None = None,
+    on_success: Callable[[Observation, np.ndarray, float], None] | None = None,
+) -> TrialRecord:
+    """Run one trial of ``method`` on ``scene`` (reset with ``seed``); see the module docstring.
+
+    ``on_success(observation, T_cam_grasp, width)`` is called after a successful grasp with what
+    the method saw and the grasp that worked, in the camera frame of the observation
+    (incremental learning stores it).
+    """
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+
+    def tick(stage: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        seconds[stage] = round(now - t, 4)
+        t = now
+
+    record = TrialRecord(
+        trial_id,
+        method.name,
+        scene.obj.object_id,
+        scene.obj.class_name,
+        pose_index,
+        seed,
+        False,
+        "error",
+        seconds=seconds,
+    )
+    try:
+        scene.reset(seed)
+        tick("reset")
+        depth = observe(scene, seed if noise else None)
+        tick("render")
+        try:
+            segmentation = segment_object(depth, scene.K, rng_seed=seed)
+        except SegmentationError as error:
+            record.reason, record.detail = "no-proposal", f"segmentation: {error}"
+            return record
+        tick("segment")
+        observation = Observation(depth, scene.K, segmentation)
+        proposals = method.propose(observation, np.random.default_rng(seed))
+        tick("propose")
+        record.candidates = len(proposals.candidates)
+        record.proposer = proposals.source
+        record.nearest_distance = (
+            None if not np.isfinite(proposals.nearest_distance) else proposals.nearest_distance
+        )
+        if not proposals.candidates:
+            record.reason, record.detail = "no-proposal", f"{method.name} proposed nothing"
+            return record
+        T_world_camera = scene.T_world_camera()
+        chosen, first_reason = None, None
+        for candidate in proposals.candidates[:max_candidates]:
+            record.tried += 1
+            if candidate.width > MAX_GRASP_WIDTH:
+                first_reason = first_reason or "too-wide"
+                continue
+            T_world = T_world_camera @ candidate.T_cam_grasp
+            reason = check_grasp(scene, T_world, candidate.width)
+            if reason is None:
+                chosen = candidate
+                break
+            first_reason = first_reason or reason
+        tick("select")
+        if chosen is None:
+            record.reason = "collision" if first_reason == "too-wide" else first_reason
+            record.detail = f"none of {record.tried} candidates was feasible ({first_reason} first)"
+            return record
+        T_world, width = T_world_camera @ chosen.T_cam_grasp, float(chosen.width)
+        record.T_world_grasp, record.width = T_world.tolist(), width
+        outcome = execute_grasp(scene, T_world, width, observer=observer)
+        tick("execute")
+        record.success, record.reason = outcome.success, outcome.reason
+        record.finger_gap_m, record.lifted_m = outcome.finger_gap_m, outcome.lifted_m
+        record.detail = outcome.detail
+        if outcome.success and on_success is not None:
+            on_success(observation, chosen.T_cam_grasp, width)
+    except Exception as error:  # a trial that fails inside is a failure, never a crash
+        record.success, record.reason = False, "error"
+        record.detail = f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=3)}"
+    return record

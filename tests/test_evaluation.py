@@ -1,0 +1,53 @@
+"""Trial bookkeeping: resumable records, success tables, the incremental metric."""
+
+import json
+
+import pytest
+
+from robot.evaluation import RecordLog, format_table, second_success_rate, success_table
+from robot.trial import TrialRecord
+
+
+def record(trial_id: str, class_name: str, success: bool, reason: str = "success") -> TrialRecord:
+    return TrialRecord(trial_id, "dgcm", trial_id.split("/")[0], class_name, 0, 1, success, reason)
+
+
+def test_record_log_resumes_and_ignores_a_torn_last_line(tmp_path):
+    path = tmp_path / "trials.jsonl"
+    log = RecordLog(path)
+    log.append(record("can-005/0", "can", True))
+    log.append(record("can-005/1", "can", False, "slipped"))
+    with open(path, "a") as f:
+        f.write('{"trial_id": "can-005/2", "succ')  # a run killed mid-write
+    again = RecordLog(path)
+    assert sorted(again.records) == ["can-005/0", "can-005/1"]
+    again.append(record("can-005/2", "can", True))
+    assert json.loads(path.read_text().splitlines()[-1])["trial_id"] == "can-005/2"
+    assert len(RecordLog(path).records) == 3
+
+
+def test_success_table_counts_per_class_and_reasons():
+    rows = [
+        record("a/0", "can", True).to_json(),
+        record("a/1", "can", False, "slipped").to_json(),
+        record("b/0", "mug", False, "unreachable").to_json(),
+        record("b/1", "mug", False, "slipped").to_json(),
+    ]
+    table = success_table(rows)
+    assert table["success"] == {"can": 0.5, "mug": 0.0, "overall": 0.25}
+    assert table["failures"] == {"slipped": 2, "unreachable": 1}
+    assert "overall" in format_table(table, "dgcm").splitlines()[0]
+
+
+@pytest.mark.parametrize(
+    ("successes", "expected"),
+    [
+        ([False, True, False, True, True, True, False], 2 / 3),  # after the 2nd success: T T F
+        ([True, True] + [True] * 9 + [False] * 3, 0.9),  # only the next ten count
+        ([False, True, False], None),  # no second success yet
+        ([True, True], None),  # nothing after it
+    ],
+)
+def test_rate_after_the_second_success(successes, expected):
+    rate = second_success_rate(successes)
+    assert rate == (pytest.approx(expected) if expected is not None else None)
