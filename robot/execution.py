@@ -165,7 +165,7 @@ def _contacts_between(
 def hand_collides(scene: Scene, qpos: np.ndarray) -> bool:
     """Whether the hand's geoms (wrist roll link, palm, fingers) penetrate the table or the
     object at robot configuration ``qpos`` ((nq,) model qpos, the object where it is in it)."""
-    others = np.concatenate([scene.table_geoms, [scene.object_geom]])
+    others = np.concatenate([scene.table_geoms, scene.object_geoms])
     return bool(_contacts_between(scene, qpos, scene.hsr.hand_geom_ids, others))
 
 
@@ -175,7 +175,7 @@ def robot_contacts(scene: Scene, qpos: np.ndarray) -> list[str]:
     m = scene.model
     env = np.concatenate([scene.table_geoms, [scene.floor_geom]])
     pairs = _contacts_between(scene, qpos, scene.hsr.robot_geom_ids, env)
-    pairs += _contacts_between(scene, qpos, scene.hsr.hand_geom_ids, np.array([scene.object_geom]))
+    pairs += _contacts_between(scene, qpos, scene.hsr.hand_geom_ids, scene.object_geoms)
     name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)  # noqa: E731
     return [f"{name(a)}/{name(b)}" for a, b in pairs]
 

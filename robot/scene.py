@@ -13,11 +13,12 @@ back home), so many trials run in one process.
 
 Contacts: elliptic friction cones, ``impratio`` 10 and no-slip iterations (DESIGN.md 6, grasp
 pitfalls); the object's contacts have condim 6 (sliding, torsional, rolling friction). Collision
-geometry of the object: MuJoCo collides a mesh geom as its convex hull, and the object is one
-mesh geom, so it collides as the convex hull of its mesh (exact for cans, boxes, bottles, fruit;
-a mug's hull closes its handle, a bowl's and a cup's their cavity, a tape roll's its hole).
-Rendering shows the mesh itself. Mass is ``density * volume`` (the mesh's volume when it is
-watertight, else the hull's), capped at ``max_mass``.
+geometry of the object: MuJoCo collides a mesh geom as its convex hull, so a nearly convex
+object (can, box, bottle, fruit) collides as its hull, and a concave one (mug, cup, bowl, clamp,
+tape, pitcher) as CoACD's convex parts (``robot/collision.py``), so rims, handles and the gaps of
+a clamp can be grasped. The parts are massless and hidden from renders; the visual mesh carries
+the mass and inertia and never collides. Mass is ``density * volume`` (the mesh's volume when it
+is watertight, else the hull's), capped at ``max_mass``.
 
 The head camera renders depth through ``render.mjdepth.OffscreenRenderer`` with the Xtion's exact
 pinhole intrinsics (``HEAD_CAMERA_K``, 640 x 480); ``depth_noise`` is an optional sensor noise
@@ -33,6 +34,7 @@ import numpy as np
 
 from render.mjdepth import OffscreenRenderer, mujoco
 from render.objects import ObjectModel
+from robot.collision import collision_parts
 from robot.hsr import (
     BASE_RADIUS,
     ENV_CONAFFINITY,
@@ -43,6 +45,8 @@ from robot.hsr import (
     HSRLayout,
     add_hsr,
 )
+
+COLLISION_GROUP = 3  # geom group of the object's collision parts: hidden from every render
 
 
 @dataclass(frozen=True)
@@ -234,19 +238,35 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
     )
     body = world.add_body(name="object", pos=[centre[0], 0.0, 1.0])
     body.add_freejoint(name="object_free")
-    geom = _env_geom(
-        body.add_geom(
-            name="object",
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname="object_mesh",
-            rgba=[0.2, 0.45, 0.8, 1],
-        ),
-        config.friction,
+    # The visual mesh carries the mass and the exact inertia; it is seen, never collided.
+    visual = body.add_geom(
+        name="object",
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname="object_mesh",
+        rgba=[0.2, 0.45, 0.8, 1],
     )
-    geom.mass = object_mass(obj, config.density, config.max_mass)
-    # Sliding, torsional and rolling friction: rounded objects stop rolling as real ones do.
-    geom.condim = 6
-    geom.friction = [config.friction, config.torsional_friction, config.rolling_friction]
+    visual.contype, visual.conaffinity = 0, 0
+    visual.mass = object_mass(obj, config.density, config.max_mass)
+    # Collision: convex parts (robot/collision.py), massless, in a group renders leave out.
+    for k, (vertices, faces) in enumerate(collision_parts(obj.mesh)):
+        part_mesh = spec.add_mesh(name=f"object_part_{k}")
+        part_mesh.uservert = vertices.ravel().tolist()
+        part_mesh.userface = faces.ravel().tolist()
+        part_mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
+        geom = _env_geom(
+            body.add_geom(
+                name=f"object_collision_{k}",
+                type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=f"object_part_{k}",
+                group=COLLISION_GROUP,
+                rgba=[0.9, 0.3, 0.3, 0.5],
+            ),
+            config.friction,
+        )
+        geom.mass = 0.0
+        # Sliding, torsional and rolling friction: rounded objects stop rolling as real ones do.
+        geom.condim = 6
+        geom.friction = [config.friction, config.torsional_friction, config.rolling_friction]
     return spec, layout
 
 
@@ -309,7 +329,10 @@ class Scene:
         self.hsr = HSR(self.model, layout)
         m = self.model
         self.object_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
-        self.object_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
+        # The object's colliding geoms (its convex parts; the visual mesh does not collide).
+        self.object_geoms = np.flatnonzero(
+            (m.geom_bodyid == self.object_body) & (m.geom_contype != 0)
+        )
         joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
         self.object_qpos_adr = int(m.jnt_qposadr[joint])
         self.object_dof_adr = int(m.jnt_dofadr[joint])
@@ -508,6 +531,7 @@ class Scene:
         if self._renderer is None:
             w, h = HEAD_CAMERA_SIZE
             self._renderer = OffscreenRenderer(self.model, w, h)
+            self._renderer.option.geomgroup[COLLISION_GROUP] = 0
             self._renderer.set_intrinsics(self.hsr.camera_id, self.K)
         depth = self._renderer.depth(self._sync_scratch(), self.hsr.camera_id)
         near, far = self.config.depth_range
@@ -521,7 +545,11 @@ class Scene:
         if renderer is None:
             renderer = mujoco.Renderer(self.model, height=key[1], width=key[0])
             self._external[key] = renderer
-        renderer.update_scene(self._sync_scratch(), camera=self.external_camera)
+        option = mujoco.MjvOption()
+        option.geomgroup[COLLISION_GROUP] = 0
+        renderer.update_scene(
+            self._sync_scratch(), camera=self.external_camera, scene_option=option
+        )
         return renderer.render().copy()
 
     def close(self) -> None:
