@@ -860,6 +860,7 @@ class ExperienceDB:
         not at all: written to a temporary file beside ``path``, flushed, then renamed over it.
         """
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
         _remove(tmp)
         try:

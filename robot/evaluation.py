@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from render.camera import HSR_HEAD
 from render.objects import ObjectModel, load_mesh_file, make_procedural
 from render.objects.spec import spec_items
 from robot.methods import Observation, make_method
@@ -134,40 +135,48 @@ class AnnotatedView:
     class_name: str
 
 
-def annotated_view(scene: Scene, seed: int, kind: str = "top") -> AnnotatedView:
-    """Reset ``scene`` with ``seed``, look, segment, and annotate the object's canonical grasp.
+def observe_on_table(scene: Scene, seed: int) -> Observation:
+    """Reset ``scene`` with ``seed``, look with the head camera and segment the object.
 
     Raises:
         SegmentationError: the object could not be segmented.
     """
     scene.reset(seed)
     depth = observe(scene, None)
-    segmentation = segment_object(depth, scene.K, rng_seed=seed)
+    return Observation(depth, scene.K, segment_object(depth, scene.K, rng_seed=seed))
+
+
+def annotations_in_camera(scene: Scene, kinds: Sequence[str]) -> list[tuple[np.ndarray, float]]:
+    """(T_cam_grasp, width) of every annotated grasp of the object of one of ``kinds``, where
+    the object rests now."""
+    T_cam_obj = np.linalg.inv(scene.T_world_camera()) @ scene.object_pose()
+    return [(T_cam_obj @ g.T_obj_grasp, g.width) for g in scene.obj.grasps if g.kind in kinds]
+
+
+def annotated_view(scene: Scene, seed: int, kind: str = "top") -> AnnotatedView:
+    """A view of the object on the table with its canonical (first) grasp of ``kind``.
+
+    Raises:
+        SegmentationError: the object could not be segmented.
+    """
+    observation = observe_on_table(scene, seed)
     grasp = annotation_grasp(scene.obj, kind)
     T_cam = np.linalg.inv(scene.T_world_camera()) @ scene.object_pose() @ grasp.T_obj_grasp
-    return AnnotatedView(
-        Observation(depth, scene.K, segmentation),
-        T_cam,
-        grasp.width,
-        scene.obj.object_id,
-        scene.obj.class_name,
-    )
+    return AnnotatedView(observation, T_cam, grasp.width, scene.obj.object_id, scene.obj.class_name)
 
 
 def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
     """Add an annotated (or successful) view to an experience database with its duplicates."""
-    from dgcmjax.experience import build_group
-    from render.preprocess import preprocess
+    from dgcmjax.experience import group_from_image
 
     obs = view.observation
-    crop = preprocess(obs.depth, obs.segmentation.mask, obs.K, size=model.config.crop_size)
-    rows = build_group(
+    rows = group_from_image(
         model,
-        crop,
+        obs.depth,
+        obs.segmentation.mask,
+        obs.K,
         view.T_cam_grasp,
         view.width,
-        depth=obs.depth,
-        image_mask=obs.segmentation.mask,
         object_id=view.object_id,
         class_name=view.class_name,
         source=source,
@@ -193,24 +202,28 @@ def build_experience_database(
     objects: Sequence[ObjectModel],
     views_per_object: int,
     seed: int,
-    kind: str = "top",
+    kinds: Sequence[str] = ("top",),
 ):
-    """The prior experience of a trial protocol: ``views_per_object`` annotated views of each
-    object. Resumable: views already stored (by their source tag) are skipped."""
+    """The prior experience of a trial protocol: ``views_per_object`` head-camera views of each
+    object, each stored once per annotated grasp of ``kinds`` (the paper's database holds every
+    annotation of an image, from the top and from the side). Resumable: views already stored
+    (by their source tag) are skipped."""
     db = open_or_create_database(directory, model, model_path)
     done = {g.source for g in db.groups()}
     for obj in tqdm(objects, desc="experience", unit="object"):
         scene = None
         for k in range(views_per_object):
-            source = f"annotation:{obj.object_id}:{kind}:{k}"
-            if source in done:
+            tag = f"annotation:{obj.object_id}:{k}"
+            if any(source.startswith(tag + ":") for source in done):
                 continue
             scene = scene or Scene(obj)
             try:
-                view = annotated_view(scene, seed=seed + 1000 * k + 17, kind=kind)
-            except (SegmentationError, ValueError):
+                observation = observe_on_table(scene, seed=seed + 1000 * k + 17)
+            except SegmentationError:
                 continue
-            store_view(db, model, view, source)
+            for a, (T_cam, width) in enumerate(annotations_in_camera(scene, kinds)):
+                view = AnnotatedView(observation, T_cam, width, obj.object_id, obj.class_name)
+                store_view(db, model, view, f"{tag}:{a}")
         if scene is not None:
             scene.close()
     return db
@@ -380,7 +393,13 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
     model = load_model(model_path)
     prior = protocol_objects(config.objects, config.experience_instances, config.library_seed)
     base = build_experience_database(
-        out / "experiences", model, Path(model_path), prior, config.experience_views, config.seed
+        out / "experiences",
+        model,
+        Path(model_path),
+        prior,
+        config.experience_views,
+        config.seed,
+        tuple(config.experience_grasps.split(",")),
     )
     snapshot = base.export(out / "incremental" / "prior.sqlite")
     base.close()
@@ -564,20 +583,39 @@ def plot_offline(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def run_semantic(config: ml_collections.ConfigDict, model_path: str, views: int = 8) -> dict:
+def handle_visible(view, crop_size: int) -> bool:
+    """Whether enough of the handle's grasp region is in view to match it (a view whose handle
+    is turned away cannot show DGCM-Net where the handle is)."""
+    from dgcmjax.transfer import MIN_ROI_POINTS, roi_mask
+    from render.preprocess import preprocess
+
+    crop = preprocess(view.depth, view.mask, HSR_HEAD.K, size=crop_size)
+    return (
+        int(roi_mask(crop.points, crop.mask, view.T_cam_grasp, view.width).sum()) >= MIN_ROI_POINTS
+    )
+
+
+def run_semantic(
+    config: ml_collections.ConfigDict, model_path: str, views: int = 12, experiences: int = 2
+) -> dict:
     """Handle grasps of mugs as the only experiences: how often DGCM-Net's best grasp on an
     unseen mug lands on its handle (within 3 cm of the handle annotation, approach within 15
-    degrees), and how often it meets the offline metric against the handle grasp."""
+    degrees). Views whose handle is turned away from the camera are left out (counted)."""
     from dgcmjax.inference import load_model
     from dgcmjax.offline import evaluate
 
     model = load_model(model_path)
     mugs = protocol_objects("mug", config.target_instances, config.library_seed)
     per_object = table_views(mugs, views, config.seed, kind="handle")
-    accuracy, records = evaluate(model, per_object, 1, "other-instances")
+    S = model.config.crop_size
+    visible = [[v for v in rows if handle_visible(v, S)] for rows in per_object]
+    hidden = sum(len(a) - len(b) for a, b in zip(per_object, visible, strict=True))
+    accuracy, records = evaluate(model, visible, experiences, "other-instances")
     on_handle = [r["translation_error_m"] < 0.03 and r["rotation_error_deg"] < 15 for r in records]
     return {
         "on_handle": float(np.mean(on_handle)) if on_handle else None,
         "metric_vs_handle_grasp": accuracy["overall"],
         "queries": len(records),
+        "views_with_handle_hidden": hidden,
+        "experiences_per_mug": experiences,
     }

@@ -4,8 +4,8 @@
 2. The head camera's depth is rendered (optionally with sensor noise).
 3. The object is segmented from the depth alone (RANSAC table plane, points above it, cluster).
 4. The method proposes grasps; candidates wider than the hand, unreachable by whole-body IK, or
-   whose hand collides with the table or object at the grasp or pre-grasp are passed over, best
-   first, up to ``max_candidates``.
+   whose hand collides with the table or object at the grasp or pre-grasp (even when backed off
+   up to 1 cm along the approach) are passed over, best first, up to ``max_candidates``.
 5. The first feasible one is executed (pre-grasp 0.2 m back, straight approach, close with
    limited force, lift 5 cm, hold) and judged: fingers not closed fully and the object held.
 
@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from render.objects import MAX_GRASP_WIDTH
+from robot.baselines import Candidate
 from robot.execution import check_grasp, execute_grasp
 from robot.methods import Observation
 from robot.scene import Scene, depth_noise
@@ -56,6 +57,28 @@ class TrialRecord:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+RETREATS_M = (0.0, 0.003, 0.006, 0.01)  # how far a colliding grasp may back off its approach
+
+
+def feasible_pose(
+    scene: Scene, T_world_camera: np.ndarray, candidate: Candidate
+) -> tuple[np.ndarray, str | None]:
+    """(T_cam_grasp, None) of the candidate, or of it backed off up to 1 cm along its approach
+    when only that clears the table and object (fingertips a few millimetres too deep, as a
+    real robot's grasp executor allows); else (the candidate's pose, the first reason)."""
+    first = None
+    for retreat in RETREATS_M:
+        T_cam = candidate.T_cam_grasp.copy()
+        T_cam[:3, 3] -= retreat * T_cam[:3, 2]
+        reason = check_grasp(scene, T_world_camera @ T_cam, candidate.width)
+        if reason is None:
+            return T_cam, None
+        first = first or reason
+        if reason != "collision":
+            break
+    return candidate.T_cam_grasp, first
 
 
 def observe(scene: Scene, noise_seed: int | None) -> np.ndarray:
@@ -133,10 +156,9 @@ def run_trial(
             if candidate.width > MAX_GRASP_WIDTH:
                 first_reason = first_reason or "too-wide"
                 continue
-            T_world = T_world_camera @ candidate.T_cam_grasp
-            reason = check_grasp(scene, T_world, candidate.width)
+            T_cam, reason = feasible_pose(scene, T_world_camera, candidate)
             if reason is None:
-                chosen = candidate
+                chosen = Candidate(T_cam, candidate.width, candidate.score, candidate.kind)
                 break
             first_reason = first_reason or reason
         tick("select")

@@ -20,6 +20,7 @@ def get_config() -> ml_collections.ConfigDict:
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)
     c.experience_views = 2  # annotated head-camera views stored per experience instance
+    c.experience_grasps = "top,side"  # annotation kinds stored per view (each its own experience)
     # Offline experiments (evaluate.py offline): head-camera views with canonical top grasps.
     c.offline_objects = "can,mug,cup,bottle"
     # Incremental learning (evaluate.py incremental): classes absent from the database.

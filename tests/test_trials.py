@@ -1,0 +1,93 @@
+"""Trials end to end on the smoke protocol: every method runs, records resume, experience grows."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import BUNDLED_MODEL, REPO
+
+import evaluate
+from render.objects import make_procedural
+from robot import evaluation
+from robot.methods import DgcmMethod, IncrementalMethod, make_method
+from robot.scene import Scene
+from robot.trial import run_trial
+
+SMOKE = REPO / "configs" / "trials" / "smoke.py"
+
+
+def test_trials_write_a_table_and_resume_without_redoing(tmp_path):
+    out, summary = tmp_path / "trials", tmp_path / "heightmap.json"
+    args = [
+        "trials",
+        "--config",
+        str(SMOKE),
+        "--method",
+        "heightmap",
+        "--out",
+        str(out),
+        "--json",
+        str(summary),
+        "--objects",
+        "can",
+        "--config.poses_per_object=2",
+    ]
+    assert evaluate.main(args) == 0
+    first = json.loads(summary.read_text())
+    assert first["method"] == "heightmap" and first["trials"] == 2
+    assert set(first["success"]) == {"can", "overall"}
+    assert first["trials_per_min"] > 0
+    lines = (out / "trials-heightmap.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    # Physics decided it: every success has fingers apart and the can lifted.
+    for row in map(json.loads, lines):
+        if row["success"]:
+            assert row["finger_gap_m"] > 0.004 and row["lifted_m"] > 0.02
+    assert evaluate.main(args) == 0  # nothing left to do: the records are reused
+    assert (out / "trials-heightmap.jsonl").read_text().splitlines() == lines
+    assert json.loads(summary.read_text())["success"] == first["success"]
+
+
+def test_a_typo_in_a_trial_config_key_is_an_error(capsys):
+    assert (
+        evaluate.main(
+            ["trials", "--config", str(SMOKE), "--method", "dgcm", "--config.poses_per_objekt=3"]
+        )
+        == 2
+    )
+    assert "poses_per_object" in capsys.readouterr().err
+
+
+def test_dgcm_trial_and_incremental_storage(tmp_path):
+    from dgcmjax.inference import load_model
+
+    model = load_model(BUNDLED_MODEL)
+    objects = evaluation.protocol_objects("can", (0,), 0)
+    db = evaluation.build_experience_database(
+        tmp_path / "db", model, BUNDLED_MODEL, objects, views_per_object=1, seed=0
+    )
+    tops = sum(g.kind == "top" for g in objects[0].grasps)
+    assert len(db) == 5 * tops  # one view, each top grasp with its four rotated duplicates
+    target = make_procedural("can", 5, seed=0)
+    scene = Scene(target)
+    method = IncrementalMethod(DgcmMethod(model, db), make_method("heightmap"), 100.0)
+    record = run_trial(
+        scene,
+        method,
+        "can-005/0",
+        0,
+        3,
+        on_success=evaluation.success_recorder(db, model, target, "can-005/0"),
+    )
+    assert record.proposer == "dgcm" and np.isfinite(record.nearest_distance)
+    assert record.success, record.detail
+    assert len(db) == 5 * tops + 5  # the success was stored, with its duplicates
+    assert {g.source for g in db.groups()} >= {"trial:can-005/0"}
+    scene.close()
+    db.close()
+
+
+@pytest.mark.parametrize("method", ["dgcm", "fused"])
+def test_methods_that_need_experience_say_so(method):
+    with pytest.raises(ValueError, match="needs a model"):
+        make_method(method)
