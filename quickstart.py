@@ -6,7 +6,8 @@ Generates configs/data/smoke.py's dataset (320 views of 8 procedural objects), b
 generation on it, writes a contact sheet, and trains configs/train/smoke.py for a minute (it
 generates its own 64 px data); then, with the bundled model (models/small.npz), stores one
 rendered view of each of four unseen objects as an experience and proposes grasps for new views
-of them (``proposal-<class>.png`` and ``.json``). Later stages (trials) join here as they land.
+of them (``proposal-<class>.png`` and ``.json``); last, a few grasp trials of the simulated robot
+with DGCM-Net (``trials/``, ``trial.gif``).
 """
 
 from __future__ import annotations
@@ -61,7 +62,25 @@ def main() -> int:
         print(f"  {key:34s} {value:10.4f}")
     print(f"tensorboard --logdir {out / 'train' / 'tb'}")
     propose_from_experience(out)
+    simulated_trials(out)
     return 0
+
+
+def simulated_trials(out: Path) -> None:
+    """Grasp trials on the simulated robot with DGCM-Net (configs/trials/smoke.py: a can and a
+    mug, two poses each; ``python evaluate.py trials`` runs the paper's protocol)."""
+    from robot.evaluation import format_table, run_trials
+
+    config = load_config(REPO / "configs" / "trials" / "smoke.py")
+    summary = run_trials(
+        config,
+        "dgcm",
+        out / "trials",
+        str(REPO / "models" / "small.npz"),
+        video=out / "trial.gif",
+    )
+    print(format_table(summary, "dgcm"))
+    print(f"trial video: {summary.get('video')}; records: {summary['records']}")
 
 
 def propose_from_experience(out: Path) -> None:
@@ -71,7 +90,7 @@ def propose_from_experience(out: Path) -> None:
 
     from dgcmjax.clustering import grasp_error
     from dgcmjax.drawing import proposal_sheet
-    from dgcmjax.experience import build_group
+    from dgcmjax.experience import group_from_image
     from dgcmjax.experience_db import ExperienceDB
     from dgcmjax.inference import load_model, model_fingerprint
     from dgcmjax.offline import render_views
@@ -79,7 +98,6 @@ def propose_from_experience(out: Path) -> None:
     from dgcmjax.proposer import GraspProposer
     from render.camera import HSR_HEAD
     from render.objects import make_procedural
-    from render.preprocess import preprocess
 
     model_path = REPO / "models" / "small.npz"
     model = load_model(model_path)
@@ -91,15 +109,14 @@ def propose_from_experience(out: Path) -> None:
         out / "experiences", model_fingerprint(model_path), model.config.descriptor_dim, size
     ) as db:
         for stored, _ in views:
-            crop = preprocess(stored.depth, stored.mask, HSR_HEAD.K, size=size)
             db.add_group(
-                build_group(
+                group_from_image(
                     model,
-                    crop,
+                    stored.depth,
+                    stored.mask,
+                    HSR_HEAD.K,
                     stored.T_cam_grasp,
                     stored.width,
-                    depth=stored.depth,
-                    image_mask=stored.mask,
                     object_id=stored.object_id,
                     class_name=stored.class_name,
                 )

@@ -24,13 +24,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dgcmjax.experience import build_group
+from dgcmjax.experience import group_from_image
 from dgcmjax.inference import NUMPY_MODULE, load_model, model_fingerprint
 from dgcmjax.offline import top_grasp
 from render.camera import HSR_HEAD
 from render.objects import make_procedural, procedural_classes
 from render.poses import PoseSampler, pose_from_view
-from render.preprocess import preprocess
 from render.view_scene import ObjectViewRenderer
 
 
@@ -71,15 +70,14 @@ def build_database(directory: Path, model, model_path: Path, rows: int, source: 
     groups = -(-rows // 5)
     for g in tqdm(range(groups), desc="experiences", unit="group"):
         depth, T_grasp, width, obj = source.view(g)
-        crop = preprocess(depth, depth > 0, HSR_HEAD.K, size=model.config.crop_size)
         db.add_group(
-            build_group(
+            group_from_image(
                 model,
-                crop,
+                depth,
+                depth > 0,
+                HSR_HEAD.K,
                 T_grasp,
                 width,
-                depth=depth,
-                image_mask=depth > 0,
                 object_id=obj.object_id,
                 class_name=obj.class_name,
                 source="bench",

@@ -113,6 +113,28 @@ def rolled_depth(
     return np.where(new_mask, z, 0).astype(np.float32), new_mask
 
 
+def group_from_image(
+    model,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    K: np.ndarray,
+    T_cam_grasp: np.ndarray,
+    width: float,
+    *,
+    keep_image: bool = True,
+    **labels,
+) -> list[Experience]:
+    """:func:`build_group` of a full depth image (H, W) and object mask: the view is
+    preprocessed (``render.preprocess.preprocess`` at the model's crop size) as every input is.
+    ``keep_image`` stores the full depth and mask on the first row; ``labels`` are
+    ``object_id``, ``class_name``, ``source``, ``rotations_deg``, ``cache_decoder``."""
+    from render.preprocess import preprocess
+
+    crop = preprocess(depth, mask, K, size=model.config.crop_size)
+    image = {"depth": depth, "image_mask": mask} if keep_image else {}
+    return build_group(model, crop, T_cam_grasp, width, **image, **labels)
+
+
 def build_group(
     model,
     crop,

@@ -29,13 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from dgcmjax.clustering import grasp_error
-from dgcmjax.experience import build_group
+from dgcmjax.experience import group_from_image
 from dgcmjax.proposer import GraspProposer, MemoryExperiences
 from dgcmjax.transfer import DEFAULT_SETTINGS, TransferSettings
 from render.camera import HSR_HEAD
 from render.objects import ObjectModel, grasps_at_scale, make_procedural
 from render.poses import PoseSampler, pose_from_view
-from render.preprocess import preprocess
 from render.view_scene import ObjectViewRenderer
 
 CLASSES = ("can", "mug", "cup", "bottle")
@@ -97,18 +96,19 @@ def build_store(model, per_object: list[list[View]], n: int, keep=None):
     """An in-memory database of the first ``n`` views of every object for which ``keep(view)``
     holds (all when None)."""
     store = MemoryExperiences()
-    S = model.config.crop_size
     for views in per_object:
         for v in views[:n]:
             if keep is not None and not keep(v):
                 continue
-            crop = preprocess(v.depth, v.mask, HSR_HEAD.K, size=S)
             store.add_group(
-                build_group(
+                group_from_image(
                     model,
-                    crop,
+                    v.depth,
+                    v.mask,
+                    HSR_HEAD.K,
                     v.T_cam_grasp,
                     v.width,
+                    keep_image=False,
                     object_id=v.object_id,
                     class_name=v.class_name,
                 )

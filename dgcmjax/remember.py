@@ -57,11 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--source", default="annotation")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
-    from dgcmjax.experience import build_group
+    from dgcmjax.experience import group_from_image
     from dgcmjax.experience_db import DB_FILE, ExperienceDB, ExperienceDBError
     from dgcmjax.inference import load_model, model_fingerprint
     from dgcmjax.numpy_model import ModelFileError
-    from render.preprocess import as_metres, preprocess
+    from render.preprocess import as_metres
 
     try:
         depth = as_metres(read_image(args.depth, "depth"))
@@ -70,14 +70,13 @@ def main(argv: list[str] | None = None) -> int:
         T, width = read_grasp(args.grasp)
         model = load_model(args.model)
         fingerprint = model_fingerprint(args.model)
-        crop = preprocess(depth, mask, K, size=model.config.crop_size)
-        rows = build_group(
+        rows = group_from_image(
             model,
-            crop,
+            depth,
+            mask,
+            K,
             T,
             width,
-            depth=depth,
-            image_mask=mask,
             object_id=args.object_id,
             class_name=args.class_name,
             source=args.source,

@@ -9,14 +9,13 @@ from PIL import Image
 
 from dgcmjax import propose
 from dgcmjax.clustering import grasp_error
-from dgcmjax.experience import build_group
+from dgcmjax.experience import group_from_image
 from dgcmjax.experience_db import ExperienceDB
 from dgcmjax.inference import load_model, model_fingerprint
 from dgcmjax.offline import render_views, top_grasp
 from dgcmjax.proposer import GraspProposer, MemoryExperiences
 from render.camera import HSR_HEAD
 from render.objects import make_procedural
-from render.preprocess import preprocess
 
 
 @pytest.fixture(scope="module")
@@ -37,15 +36,14 @@ def database(tmp_path_factory, views):
     )
     for per_object in views:
         v = per_object[0]
-        crop = preprocess(v.depth, v.mask, HSR_HEAD.K, size=model.config.crop_size)
         db.add_group(
-            build_group(
+            group_from_image(
                 model,
-                crop,
+                v.depth,
+                v.mask,
+                HSR_HEAD.K,
                 v.T_cam_grasp,
                 v.width,
-                depth=v.depth,
-                image_mask=v.mask,
                 object_id=v.object_id,
                 class_name=v.class_name,
             )
