@@ -27,6 +27,7 @@ from tqdm import tqdm
 from render.camera import HSR_HEAD
 from render.objects import ObjectModel, load_mesh_file, make_procedural
 from render.objects.spec import spec_items
+from robot.execution import check_grasp, execute_grasp
 from robot.methods import Observation, make_method
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
@@ -203,30 +204,85 @@ def build_experience_database(
     views_per_object: int,
     seed: int,
     kinds: Sequence[str] = ("top",),
+    baseline_trials: int = 0,
+    baseline: str = "antipodal",
+    verify: bool = False,
 ):
-    """The prior experience of a trial protocol: ``views_per_object`` head-camera views of each
-    object, each stored once per annotated grasp of ``kinds`` (the paper's database holds every
-    annotation of an image, from the top and from the side). Resumable: views already stored
-    (by their source tag) are skipped."""
+    """The prior experience of a trial protocol, from objects that are never trial targets.
+
+    Each object gives ``views_per_object`` head-camera views, stored once per annotated grasp of
+    ``kinds`` (the paper's database holds every annotation of an image: from the top, from the
+    side), and ``baseline_trials`` trials of the ``baseline`` method whose successes are stored
+    (experience the robot collected itself, as in incremental learning: grasps known to hold in
+    this simulator). With ``verify``, an annotated grasp is stored only when the robot, executing
+    it on that very view, holds the object (the database keeps successful grasps only, as the
+    paper's does). Resumable: what is stored already (by its source tag) is skipped.
+    """
     db = open_or_create_database(directory, model, model_path)
     done = {g.source for g in db.groups()}
-    for obj in tqdm(objects, desc="experience", unit="object"):
+    for index, obj in enumerate(tqdm(objects, desc="experience", unit="object")):
         scene = None
         for k in range(views_per_object):
             tag = f"annotation:{obj.object_id}:{k}"
             if any(source.startswith(tag + ":") for source in done):
                 continue
             scene = scene or Scene(obj)
+            view_seed = seed + 1000 * k + 17
             try:
-                observation = observe_on_table(scene, seed=seed + 1000 * k + 17)
+                observation = observe_on_table(scene, view_seed)
             except SegmentationError:
                 continue
             for a, (T_cam, width) in enumerate(annotations_in_camera(scene, kinds)):
+                if verify and not annotation_holds(scene, view_seed, T_cam, width):
+                    continue
                 view = AnnotatedView(observation, T_cam, width, obj.object_id, obj.class_name)
                 store_view(db, model, view, f"{tag}:{a}")
+        method = make_method(baseline)
+        for k in range(baseline_trials):
+            trial_id = f"prior:{obj.object_id}:{k}"
+            if f"trial:{trial_id}" in done:  # a failed one runs again (same seed, stores nothing)
+                continue
+            scene = scene or Scene(obj)
+            run_trial(
+                scene,
+                method,
+                trial_id,
+                k,
+                seed + 7 * index + 31 * k + 5,
+                on_success=success_recorder(db, model, obj, trial_id),
+            )
         if scene is not None:
             scene.close()
     return db
+
+
+def annotation_holds(scene: Scene, view_seed: int, T_cam_grasp: np.ndarray, width: float) -> bool:
+    """Execute an annotated grasp on the view it annotates (``scene`` reset with ``view_seed``,
+    as observed) and report whether the object was held; the scene is left reset again."""
+    scene.reset(view_seed)
+    T_world = scene.T_world_camera() @ T_cam_grasp
+    held = (
+        check_grasp(scene, T_world, width) is None and execute_grasp(scene, T_world, width).success
+    )
+    scene.reset(view_seed)
+    return held
+
+
+def prior_experience(config: ml_collections.ConfigDict, model, model_path: str, out: Path):
+    """The protocol's experience database in ``out/experiences`` (built once, then reused)."""
+    objects = protocol_objects(config.objects, config.experience_instances, config.library_seed)
+    return build_experience_database(
+        Path(out) / "experiences",
+        model,
+        Path(model_path),
+        objects,
+        config.experience_views,
+        config.seed,
+        tuple(k for k in config.experience_grasps.split(",") if k),
+        config.experience_trials,
+        config.experience_baseline,
+        config.verify_annotations,
+    )
 
 
 # ------------------------------------------------------------------------------------ trials
@@ -246,18 +302,7 @@ def load_model_and_store(config, method: str, model_path: str | None, out: Path)
     if model_path is None:
         raise ValueError(f"method {method!r} needs --model (e.g. models/small.npz)")
     model = load_model(model_path)
-    experience_objects = protocol_objects(
-        config.objects, config.experience_instances, config.library_seed
-    )
-    db = build_experience_database(
-        out / "experiences",
-        model,
-        Path(model_path),
-        experience_objects,
-        config.experience_views,
-        config.seed,
-    )
-    return model, db
+    return model, prior_experience(config, model, model_path, out)
 
 
 def run_trials(
@@ -391,16 +436,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
 
     out = Path(out)
     model = load_model(model_path)
-    prior = protocol_objects(config.objects, config.experience_instances, config.library_seed)
-    base = build_experience_database(
-        out / "experiences",
-        model,
-        Path(model_path),
-        prior,
-        config.experience_views,
-        config.seed,
-        tuple(config.experience_grasps.split(",")),
-    )
+    base = prior_experience(config, model, model_path, out)
     snapshot = base.export(out / "incremental" / "prior.sqlite")
     base.close()
     summary: dict = {"switch_distance": config.switch_distance, "objects": {}}

@@ -21,6 +21,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.experience_instances = (0, 1, 2)
     c.experience_views = 2  # annotated head-camera views stored per experience instance
     c.experience_grasps = "top,side"  # annotation kinds stored per view (each its own experience)
+    c.experience_trials = 3  # baseline trials per experience instance; successes are stored
+    c.experience_baseline = "antipodal"
+    c.verify_annotations = True  # store an annotated grasp only if executing it holds the object
     # Offline experiments (evaluate.py offline): head-camera views with canonical top grasps.
     c.offline_objects = "can,mug,cup,bottle"
     # Incremental learning (evaluate.py incremental): classes absent from the database.

@@ -12,6 +12,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.poses_per_object = 2
     c.experience_instances = (0,)
     c.experience_views = 1
+    c.experience_trials = 0
     c.incremental_objects = "jar"
     c.incremental_attempts = 3
     return c
