@@ -40,27 +40,28 @@ class MemoryExperiences:
     """An in-memory experience store (experiments, tests); same retrieval as the database."""
 
     def __init__(self) -> None:
-        from dgcmjax.knn import DescriptorIndex
-
         self.rows: list[Experience] = []
-        self.index = DescriptorIndex(np.zeros((0, 0), np.float32), np.zeros(0, np.int64))
+        self.index = None  # a DescriptorIndex once the first group is added
 
     def add_group(self, rows: Sequence[Experience]) -> list[int]:
+        from dgcmjax.knn import DescriptorIndex
+
         first = len(self.rows)
         ids = list(range(first, first + len(rows)))
         for row, i in zip(rows, ids, strict=True):
             row.id, row.group = i, first
         self.rows.extend(rows)
         descriptors = np.stack([r.descriptor for r in rows]).astype(np.float32)
-        if len(self.index) == 0:
-            from dgcmjax.knn import DescriptorIndex
-
+        if self.index is None:
             self.index = DescriptorIndex(descriptors, np.asarray(ids, np.int64))
         else:
             self.index.append(descriptors, np.asarray(ids, np.int64))
         return ids
 
     def knn(self, query: np.ndarray, k: int = NEAREST_K) -> tuple[np.ndarray, np.ndarray]:
+        """(k,) ids and distances of the nearest rows (empty when nothing is stored)."""
+        if self.index is None:
+            return np.zeros(0, np.int64), np.zeros(0, np.float32)
         ids, distances = self.index.search(np.asarray(query, np.float32)[None], k)
         return ids[0], distances[0]
 

@@ -212,3 +212,11 @@ def test_remember_then_propose_from_the_command_line(tmp_path, views, capsys):
     best = np.array(json.loads((tmp_path / "out.json").read_text())["grasps"][0]["T_cam_grasp"])
     dt, dr = grasp_error(best, query.T_cam_grasp)
     assert dt < 0.05 and dr < 15
+
+
+def test_an_empty_store_proposes_nothing(views):
+    v = views[0][0]
+    result = GraspProposer(load_model(BUNDLED_MODEL), MemoryExperiences()).propose(
+        v.depth, v.mask, HSR_HEAD.K
+    )
+    assert result.best is None and result.proposals == [] and result.nearest_distance == np.inf
