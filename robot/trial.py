@@ -163,7 +163,7 @@ def run_trial(
             first_reason = first_reason or reason
         tick("select")
         if chosen is None:
-            record.reason = "collision" if first_reason == "too-wide" else first_reason
+            record.reason = "no-proposal" if first_reason == "too-wide" else first_reason
             record.detail = f"none of {record.tried} candidates was feasible ({first_reason} first)"
             return record
         T_world, width = T_world_camera @ chosen.T_cam_grasp, float(chosen.width)
