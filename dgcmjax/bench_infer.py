@@ -26,39 +26,12 @@ from tqdm import tqdm
 
 from dgcmjax.experience import group_from_image
 from dgcmjax.inference import NUMPY_MODULE, load_model, model_fingerprint
-from dgcmjax.offline import top_grasp
+from dgcmjax.offline import RandomViews
 from render.camera import HSR_HEAD
 from render.objects import make_procedural, procedural_classes
-from render.poses import PoseSampler, pose_from_view
-from render.view_scene import ObjectViewRenderer
 
 
-class ViewSource:
-    """Random head-camera views of library objects with their top grasps (camera frame)."""
-
-    def __init__(self, instances: int, seed: int) -> None:
-        objects = [
-            make_procedural(name, i, seed=0)
-            for name in procedural_classes()
-            for i in range(instances)
-        ]
-        self.objects = [o for o in objects if any(g.kind == "top" for g in o.grasps)]
-        self.renderer = ObjectViewRenderer(self.objects, HSR_HEAD.width, HSR_HEAD.height)
-        self.sampler = PoseSampler(HSR_HEAD)
-        self.rng = np.random.default_rng(seed)
-
-    def view(self, k: int) -> tuple[np.ndarray, np.ndarray, float, object]:
-        """(depth (H, W), T_cam_grasp, width, object) of a random view of object k."""
-        obj = self.objects[k % len(self.objects)]
-        while True:
-            T = pose_from_view(self.sampler.view(self.rng, cylindrical=False), HSR_HEAD.K)
-            depth = self.renderer.depth(k % len(self.objects), T, np.ones(3), HSR_HEAD.K)
-            if np.count_nonzero(depth) >= 200:
-                grasp = top_grasp(obj)
-                return depth, T @ grasp.T_obj_grasp, grasp.width, obj
-
-
-def build_database(directory: Path, model, model_path: Path, rows: int, source: ViewSource):
+def build_database(directory: Path, model, model_path: Path, rows: int, source: RandomViews):
     from dgcmjax.experience_db import ExperienceDB
 
     db = ExperienceDB.create(
@@ -69,17 +42,17 @@ def build_database(directory: Path, model, model_path: Path, rows: int, source: 
     )
     groups = -(-rows // 5)
     for g in tqdm(range(groups), desc="experiences", unit="group"):
-        depth, T_grasp, width, obj = source.view(g)
+        v = source.view(g)
         db.add_group(
             group_from_image(
                 model,
-                depth,
-                depth > 0,
+                v.depth,
+                v.mask,
                 HSR_HEAD.K,
-                T_grasp,
-                width,
-                object_id=obj.object_id,
-                class_name=obj.class_name,
+                v.T_cam_grasp,
+                v.width,
+                object_id=v.object_id,
+                class_name=v.class_name,
                 source="bench",
             )
         )
@@ -122,13 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     model_path = Path(args.model)
     numpy_model = load_model(model_path, "numpy")
     jax_model = load_model(model_path, "jax")
-    source = ViewSource(instances=2, seed=0)
+    library = [make_procedural(c, i, seed=0) for c in procedural_classes() for i in range(2)]
+    source = RandomViews([o for o in library if any(g.kind == "top" for g in o.grasps)], seed=0)
     with tempfile.TemporaryDirectory() as tmp:
         db = build_database(Path(tmp) / "db", numpy_model, model_path, args.experiences, source)
         queries = []
         for q in range(args.queries + 1):
-            depth, _, _, _ = source.view(7919 * q + 13)
-            queries.append((depth, depth > 0, HSR_HEAD.K))
+            v = source.view(7919 * q + 13)
+            queries.append((v.depth, v.mask, HSR_HEAD.K))
         numpy_ms, numpy_stages, numpy_results = time_queries(
             GraspProposer(numpy_model, db), queries
         )

@@ -590,6 +590,20 @@ class ExperienceDB:
             raise
         return cls(conn, path, meta, readonly)
 
+    @classmethod
+    def open_or_create(
+        cls,
+        directory: str | os.PathLike,
+        model_fingerprint: str,
+        descriptor_dim: int,
+        crop_size: int,
+    ) -> ExperienceDB:
+        """:meth:`open` the database in ``directory`` (it must be the model's), or
+        :meth:`create` it there when there is none yet."""
+        if (Path(directory) / DB_FILE).exists():
+            return cls.open(directory, model_fingerprint)
+        return cls.create(directory, model_fingerprint, descriptor_dim, crop_size)
+
     def close(self) -> None:
         """Close the connection (idempotent)."""
         self._conn.close()

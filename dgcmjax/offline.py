@@ -33,7 +33,7 @@ from dgcmjax.experience import group_from_image
 from dgcmjax.proposer import GraspProposer, MemoryExperiences
 from dgcmjax.transfer import DEFAULT_SETTINGS, TransferSettings
 from render.camera import HSR_HEAD
-from render.objects import ObjectModel, grasps_at_scale, make_procedural
+from render.objects import ObjectModel, make_procedural
 from render.poses import PoseSampler, pose_from_view
 from render.view_scene import ObjectViewRenderer
 
@@ -54,31 +54,37 @@ class View:
     width: float
 
 
-def top_grasp(obj: ObjectModel):
-    """The canonical top grasp: the first 'top' annotation (across the body, not a rim pinch)."""
+def annotation_grasp(obj: ObjectModel, kind: str = "top"):
+    """The class's canonical grasp of ``kind``: its first annotation of that kind (for 'top',
+    the grasp across the body, not a rim pinch)."""
     for grasp in obj.grasps:
-        if grasp.kind == "top":
+        if grasp.kind == kind:
             return grasp
-    raise ValueError(f"{obj.object_id} has no top grasp annotation")
+    raise ValueError(f"{obj.object_id} has no {kind!r} grasp annotation")
 
 
-def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[list[View]]:
-    """``views`` views of each object (head-camera intrinsics), per object."""
-    K = HSR_HEAD.K
-    renderer = ObjectViewRenderer(objects, HSR_HEAD.width, HSR_HEAD.height)
-    sampler = PoseSampler(HSR_HEAD)
-    rng = np.random.default_rng(seed)
-    out = []
-    for k, obj in enumerate(objects):
-        grasp = grasps_at_scale([top_grasp(obj)], np.ones(3))[0]
-        rows = []
-        while len(rows) < views:
-            T = pose_from_view(sampler.view(rng, cylindrical=False), K)
-            depth = renderer.depth(k, T, np.ones(3), K)
-            if np.count_nonzero(depth) < 200:
-                continue
-            rows.append(
-                View(
+class RandomViews:
+    """Random head-camera views of objects (``render.poses.PoseSampler``'s distances and view
+    angles, scale 1) with their canonical top grasps, drawn from one seeded generator."""
+
+    MIN_PIXELS = 200  # a view showing fewer object pixels is drawn again
+
+    def __init__(self, objects: Sequence[ObjectModel], seed: int) -> None:
+        self.objects = list(objects)
+        self.renderer = ObjectViewRenderer(self.objects, HSR_HEAD.width, HSR_HEAD.height)
+        self.sampler = PoseSampler(HSR_HEAD)
+        self.rng = np.random.default_rng(seed)
+
+    def view(self, k: int) -> View:
+        """A new random view of object ``k`` (modulo the number of objects)."""
+        index = k % len(self.objects)
+        obj = self.objects[index]
+        grasp = annotation_grasp(obj)
+        while True:
+            T = pose_from_view(self.sampler.view(self.rng, cylindrical=False), HSR_HEAD.K)
+            depth = self.renderer.depth(index, T, np.ones(3), HSR_HEAD.K)
+            if np.count_nonzero(depth) >= self.MIN_PIXELS:
+                return View(
                     obj.object_id,
                     obj.class_name,
                     depth,
@@ -86,9 +92,16 @@ def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[
                     T @ grasp.T_obj_grasp,
                     grasp.width,
                 )
-            )
-        out.append(rows)
-    renderer.close()
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[list[View]]:
+    """``views`` views of each object (head-camera intrinsics), per object."""
+    source = RandomViews(objects, seed)
+    out = [[source.view(k) for _ in range(views)] for k in range(len(objects))]
+    source.close()
     return out
 
 

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
     from dgcmjax.experience import group_from_image
-    from dgcmjax.experience_db import DB_FILE, ExperienceDB, ExperienceDBError
+    from dgcmjax.experience_db import ExperienceDB, ExperienceDBError
     from dgcmjax.inference import load_model, model_fingerprint
     from dgcmjax.numpy_model import ModelFileError
     from render.preprocess import as_metres
@@ -69,7 +69,6 @@ def main(argv: list[str] | None = None) -> int:
         K = parse_intrinsics(args.intrinsics)
         T, width = read_grasp(args.grasp)
         model = load_model(args.model)
-        fingerprint = model_fingerprint(args.model)
         rows = group_from_image(
             model,
             depth,
@@ -81,13 +80,11 @@ def main(argv: list[str] | None = None) -> int:
             class_name=args.class_name,
             source=args.source,
         )
-        directory = Path(args.db)
-        if (directory / DB_FILE).exists():
-            db = ExperienceDB.open(directory, model_fingerprint=fingerprint)
-        else:
-            cfg = model.config
-            db = ExperienceDB.create(directory, fingerprint, cfg.descriptor_dim, cfg.crop_size)
-        with db:
+        cfg = model.config
+        fingerprint = model_fingerprint(args.model)
+        with ExperienceDB.open_or_create(
+            args.db, fingerprint, cfg.descriptor_dim, cfg.crop_size
+        ) as db:
             ids = db.add_group(rows)
             total = len(db)
     except (InputFileError, PreprocessError, ModelFileError, ExperienceDBError) as error:

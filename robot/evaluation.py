@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from dgcmjax.offline import annotation_grasp
 from render.camera import HSR_HEAD
 from render.objects import ObjectModel, load_mesh_file, make_procedural
 from render.objects.spec import spec_items
@@ -46,14 +47,6 @@ def protocol_objects(spec: str, instances: Sequence[int], seed: int) -> list[Obj
         else:
             objects.append(load_mesh_file(name, label))
     return objects
-
-
-def annotation_grasp(obj: ObjectModel, kind: str = "top"):
-    """The first annotation of ``kind`` (the class's canonical grasp of that kind)."""
-    for grasp in obj.grasps:
-        if grasp.kind == kind:
-            return grasp
-    raise ValueError(f"{obj.object_id} has no {kind!r} grasp annotation")
 
 
 # ------------------------------------------------------------------------------------ results
@@ -147,10 +140,15 @@ def observe_on_table(scene: Scene, seed: int) -> Observation:
     return Observation(depth, scene.K, segment_object(depth, scene.K, rng_seed=seed))
 
 
+def camera_from_object(scene: Scene) -> np.ndarray:
+    """(4, 4) ``T_cam_obj``: the object where it rests now, in the head camera's frame."""
+    return np.linalg.inv(scene.T_world_camera()) @ scene.object_pose()
+
+
 def annotations_in_camera(scene: Scene, kinds: Sequence[str]) -> list[tuple[np.ndarray, float]]:
     """(T_cam_grasp, width) of every annotated grasp of the object of one of ``kinds``, where
     the object rests now."""
-    T_cam_obj = np.linalg.inv(scene.T_world_camera()) @ scene.object_pose()
+    T_cam_obj = camera_from_object(scene)
     return [(T_cam_obj @ g.T_obj_grasp, g.width) for g in scene.obj.grasps if g.kind in kinds]
 
 
@@ -162,7 +160,7 @@ def annotated_view(scene: Scene, seed: int, kind: str = "top") -> AnnotatedView:
     """
     observation = observe_on_table(scene, seed)
     grasp = annotation_grasp(scene.obj, kind)
-    T_cam = np.linalg.inv(scene.T_world_camera()) @ scene.object_pose() @ grasp.T_obj_grasp
+    T_cam = camera_from_object(scene) @ grasp.T_obj_grasp
     return AnnotatedView(observation, T_cam, grasp.width, scene.obj.object_id, scene.obj.class_name)
 
 
@@ -186,14 +184,14 @@ def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
 
 
 def open_or_create_database(directory: Path, model, model_path: Path):
-    from dgcmjax.experience_db import DB_FILE, ExperienceDB
+    """The experience database in ``directory`` for ``model`` (created when absent)."""
+    from dgcmjax.experience_db import ExperienceDB
     from dgcmjax.inference import model_fingerprint
 
-    fingerprint = model_fingerprint(model_path)
-    if (Path(directory) / DB_FILE).exists():
-        return ExperienceDB.open(directory, model_fingerprint=fingerprint)
     cfg = model.config
-    return ExperienceDB.create(directory, fingerprint, cfg.descriptor_dim, cfg.crop_size)
+    return ExperienceDB.open_or_create(
+        directory, model_fingerprint(model_path), cfg.descriptor_dim, cfg.crop_size
+    )
 
 
 def build_experience_database(

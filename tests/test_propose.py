@@ -12,7 +12,7 @@ from dgcmjax.clustering import grasp_error
 from dgcmjax.experience import group_from_image
 from dgcmjax.experience_db import ExperienceDB
 from dgcmjax.inference import load_model, model_fingerprint
-from dgcmjax.offline import render_views, top_grasp
+from dgcmjax.offline import annotation_grasp, render_views
 from dgcmjax.proposer import GraspProposer, MemoryExperiences
 from render.camera import HSR_HEAD
 from render.objects import make_procedural
@@ -171,7 +171,7 @@ def test_propose_cli_errors_name_the_problem(tmp_path, database, views, capsys):
 
 def test_top_grasp_is_the_across_body_one():
     mug = make_procedural("mug", 0, seed=3)
-    grasp = top_grasp(mug)
+    grasp = annotation_grasp(mug)
     assert grasp.kind == "top" and grasp.width > 0.05  # not the rim pinch
 
 
