@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dgcmjax.model_config import ModelConfig
+from dgcmjax.same_layers import max_pool_3x3_s2, same_padding, transpose_same_pad_before
 
 EXPORT_FORMAT = 1  # the version of dgcmjax.export's layout this module reads
 BATCH_NORM_EPSILON = 1e-5  # flax.nnx.BatchNorm's default
@@ -38,13 +39,6 @@ class ModelFileError(ValueError):
 # ---------------------------------------------------------------------------------------------
 # Layers
 # ---------------------------------------------------------------------------------------------
-def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
-    """XLA's SAME padding (low, high) of one axis."""
-    out = -(-size // stride)
-    total = max((out - 1) * stride + kernel - size, 0)
-    return total // 2, total - total // 2
-
-
 @dataclass(frozen=True)
 class Conv:
     """A SAME convolution (HWIO kernel, stride) with bias; batch norm already folded in."""
@@ -92,7 +86,7 @@ class ConvTranspose:
         k, _, cin, cout = self.kernel.shape
         s = self.stride
         B, H, W, _ = x.shape
-        pad_lo = k - 1 if s > k - 1 else -(-(k + s - 2) // 2)
+        pad_lo = transpose_same_pad_before(k, s)
         offset = k - 1 - pad_lo  # buffer index = o + offset >= 0
         taps = x.reshape(-1, cin) @ self.kernel.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
         taps = taps.reshape(B, H, W, k, k, cout)
@@ -112,19 +106,6 @@ def leaky(x: np.ndarray, slope: float) -> np.ndarray:
 
 def relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, 0)
-
-
-def max_pool_3x3_s2(x: np.ndarray) -> np.ndarray:
-    """SAME 3x3 max pool with stride 2 (padding counts as -inf)."""
-    B, H, W, C = x.shape
-    rows, cols = same_padding(H, 3, 2), same_padding(W, 3, 2)
-    padded = np.pad(x, ((0, 0), rows, cols, (0, 0)), constant_values=-np.inf)
-    Ho, Wo = -(-H // 2), -(-W // 2)
-    out = np.full((B, Ho, Wo, C), -np.inf, dtype=x.dtype)
-    for a in range(3):
-        for c in range(3):
-            np.maximum(out, padded[:, a : a + 2 * Ho : 2, c : c + 2 * Wo : 2], out=out)
-    return out
 
 
 def half(x: np.ndarray) -> np.ndarray:
@@ -278,7 +259,7 @@ class NumpyDGCMNet:
         slope = self.config.leaky_slope
         x = relu(self.stem(self._check(normals, "normals")))
         skips = [x]
-        x = max_pool_3x3_s2(x)
+        x = max_pool_3x3_s2(x, np)
         for b, block in enumerate(self.blocks):
             x = block(x)
             if b + 1 in (self.stage_end, len(self.blocks)):

@@ -2,10 +2,12 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from flax import nnx
 
-from dgcmjax.model import DGCMNet, ModelConfig
+from dgcmjax.model import Conv, DGCMNet, ModelConfig, SubpixelConvTranspose
+from dgcmjax.same_layers import max_pool_3x3_s2
 
 
 @pytest.mark.parametrize(("size", "width"), [(64, 0.125), (128, 0.125)])
@@ -35,3 +37,59 @@ def test_paper_network_size():
 def test_crop_size_must_divide_by_32():
     with pytest.raises(ValueError, match="multiple of 32"):
         ModelConfig(crop_size=100)
+
+
+def _values_and_grads(layer, x):
+    """The layer's output and the gradients of a random projection of it w.r.t. x and kernel."""
+    graphdef, params = nnx.split(layer)
+    apply = jax.jit(lambda params, x: nnx.merge(graphdef, params)(x))
+    y = apply(params, x)
+    probe = jax.random.normal(jax.random.key(7), y.shape)
+    grad = jax.jit(jax.grad(lambda params, x: jnp.sum(apply(params, x) * probe), argnums=(0, 1)))
+    return y, grad(params, x)
+
+
+@pytest.mark.parametrize(
+    ("kernel", "stride", "size"),
+    [(5, 2, (4, 4)), (5, 2, (2, 3)), (4, 2, (3, 5)), (3, 2, (1, 1)), (5, 3, (3, 2))],
+)
+def test_subpixel_transpose_conv_equals_flax(kernel, stride, size):
+    """The dense sub-pixel form is nnx.ConvTranspose (lax.conv_transpose, SAME): values and
+    gradients, including inputs smaller than the sub-kernel (the matmul path)."""
+    ours = SubpixelConvTranspose(6, 5, kernel, stride, rngs=nnx.Rngs(0))
+    flax = nnx.ConvTranspose(6, 5, (kernel, kernel), strides=stride, rngs=nnx.Rngs(0))
+    bias = jax.random.normal(jax.random.key(1), (5,))
+    ours.bias[...] = bias
+    flax.bias[...] = bias
+    x = jax.random.normal(jax.random.key(2), (2, *size, 6))
+    y_ours, g_ours = _values_and_grads(ours, x)
+    y_flax, g_flax = _values_and_grads(flax, x)
+    assert y_ours.shape == (2, stride * size[0], stride * size[1], 5)
+    assert jnp.abs(y_ours - y_flax).max() < 1e-5
+    for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_flax), strict=True):
+        assert jnp.abs(a - b).max() < 1e-4
+
+
+@pytest.mark.parametrize(("stride", "size"), [(1, 6), (2, 6), (2, 7)])
+def test_pointwise_conv_equals_flax(stride, size):
+    ours = Conv(6, 5, (1, 1), strides=stride, rngs=nnx.Rngs(0))
+    flax = nnx.Conv(6, 5, (1, 1), strides=stride, rngs=nnx.Rngs(0))
+    ours.bias[...] = flax.bias[...] = jax.random.normal(jax.random.key(1), (5,))
+    x = jax.random.normal(jax.random.key(2), (2, size, size, 6))
+    y_ours, g_ours = _values_and_grads(ours, x)
+    y_flax, g_flax = _values_and_grads(flax, x)
+    assert jnp.abs(y_ours - y_flax).max() < 1e-5
+    for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_flax), strict=True):
+        assert jnp.abs(a - b).max() < 1e-5
+
+
+@pytest.mark.parametrize("size", [(8, 8), (7, 5)])
+def test_max_pool_equals_flax_in_jax_and_numpy(size):
+    x = jax.random.normal(jax.random.key(3), (2, *size, 4))  # no ties: one gradient answer
+    flax = lambda x: nnx.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")  # noqa: E731
+    ours = lambda x: max_pool_3x3_s2(x, jnp)  # noqa: E731
+    assert jnp.array_equal(ours(x), flax(x))
+    assert np.array_equal(max_pool_3x3_s2(np.asarray(x), np), np.asarray(flax(x)))
+    probe = jax.random.normal(jax.random.key(4), flax(x).shape)
+    grad = [jax.grad(lambda x, f=f: jnp.sum(f(x) * probe))(x) for f in (ours, flax)]
+    assert jnp.array_equal(grad[0], grad[1])

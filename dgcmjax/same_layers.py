@@ -1,0 +1,47 @@
+"""XLA's SAME padding rules, and the max pool, shared by the Flax model and the numpy path.
+
+JAX-free (the numpy inference path imports it); array functions take their array module ``xp``
+(``numpy`` or ``jax.numpy``), so both paths run the same code.
+"""
+
+from __future__ import annotations
+
+from types import ModuleType
+from typing import Any
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """XLA's SAME padding (before, after) of one axis of ``size`` pixels: the output has
+    ``ceil(size / stride)`` pixels and the smaller half of the padding comes first."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def transpose_same_pad_before(kernel: int, stride: int) -> int:
+    """Zeros before the stride-dilated input in ``lax.conv_transpose(..., padding="SAME")``.
+
+    Output pixel o of that transposed convolution sums ``x[m] * kernel[t]`` over
+    ``o + t - pad_before = stride * m`` (kernel not flipped); the output has ``stride * n`` pixels.
+    """
+    return kernel - 1 if stride > kernel - 1 else -(-(kernel + stride - 2) // 2)
+
+
+def max_pool_3x3_s2(x: Any, xp: ModuleType) -> Any:
+    """SAME 3x3 max pool of stride 2, padding counting as -inf: (B, H, W, C) -> (B, ceil(H/2),
+    ceil(W/2), C), as the maximum of nine strided slices.
+
+    With ``xp = jax.numpy`` its gradient is a chain of selects: XLA's gradient of
+    ``nnx.max_pool`` on CPU (a reduce-window carrying four index arrays) cost about 30 ms of a
+    300 ms training step of the small config.
+    """
+    H, W = x.shape[1:3]
+    rows, cols = same_padding(H, 3, 2), same_padding(W, 3, 2)
+    padded = xp.pad(x, ((0, 0), rows, cols, (0, 0)), constant_values=-xp.inf)
+    Ho, Wo = -(-H // 2), -(-W // 2)
+    out = padded[:, 0 : 2 * Ho : 2, 0 : 2 * Wo : 2]
+    for a in range(3):
+        for c in range(3):
+            if a or c:
+                out = xp.maximum(out, padded[:, a : a + 2 * Ho : 2, c : c + 2 * Wo : 2])
+    return out
