@@ -816,7 +816,7 @@ def heightmap_grasps(
     *,
     cell: float = 0.01,
     angles: int = 8,
-    min_height: float = 0.015,
+    min_height: float = 0.01,
     max_cells: int = 150,
     front: bool = True,
     hand: HandModel = HAND,

@@ -3,7 +3,8 @@
 - :func:`run_trials`: the protocol of Table 2: classes x instances x poses, the same seeds and
   poses for every method, records appended as they finish (a rerun resumes), a success table.
 - :func:`run_incremental`: objects of classes absent from the database; the baseline until the
-  nearest feature distance drops below a threshold, then DGCM-Net; every success is stored.
+  nearest feature distance drops below a threshold, then DGCM-Net; every success is stored; at
+  least ``incremental_attempts`` attempts, and on until ten follow the second success.
 - :func:`build_experience_database`: the robot's prior experience: annotated head-camera views of
   objects that are not trial targets (segmented exactly as trial inputs are).
 
@@ -418,13 +419,27 @@ def success_recorder(db, model, obj: ObjectModel, trial_id: str):
     return remember
 
 
-def second_success_rate(successes: Sequence[bool], window: int = 10) -> float | None:
-    """Success rate over the ``window`` attempts after the second success (None before it)."""
+RATE_WINDOW = 10  # the target: success over the ten attempts after the second success
+
+
+def second_success_rate(successes: Sequence[bool], window: int = RATE_WINDOW) -> float | None:
+    """Success rate over the ``window`` attempts after the second success (fewer if the run
+    ended sooner; None before it)."""
     hits = [k for k, s in enumerate(successes) if s]
     if len(hits) < 2 or hits[1] + 1 >= len(successes):
         return None
     after = successes[hits[1] + 1 : hits[1] + 1 + window]
     return float(np.mean(after))
+
+
+def attempts_needed(successes: Sequence[bool], minimum: int, window: int = RATE_WINDOW) -> int:
+    """How many attempts the incremental run makes, given the outcomes so far: at least
+    ``minimum``, and on until ``window`` attempts follow the second success, but never more
+    than ``minimum + window`` (an object that is hardly ever grasped stops at ``minimum``)."""
+    hits = [k for k, s in enumerate(successes) if s]
+    if len(hits) < 2:
+        return minimum
+    return min(max(minimum, hits[1] + 1 + window), minimum + window)
 
 
 def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Path) -> dict:
@@ -451,9 +466,15 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         method = IncrementalMethod(DgcmMethod(model, db), baseline, config.switch_distance)
 
         scene = Scene(obj)
-        for attempt in tqdm(range(config.incremental_attempts), desc=obj.object_id, unit="try"):
+        successes: list[bool] = []
+        progress = tqdm(desc=obj.object_id, unit="try", total=config.incremental_attempts)
+        while len(successes) < attempts_needed(successes, config.incremental_attempts):
+            attempt = len(successes)
+            progress.total = attempts_needed(successes, config.incremental_attempts)
+            progress.update()
             trial_id = f"{obj.object_id}/{attempt}"
             if trial_id in log.records:
+                successes.append(bool(log.records[trial_id]["success"]))
                 continue
             seed = trial_seed(config, 500 + index, attempt)
             record = run_trial(
@@ -467,10 +488,11 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
                 on_success=success_recorder(db, model, obj, trial_id),
             )
             log.append(record)
+            successes.append(bool(record.success))
+        progress.close()
         scene.close()
         db.close()
-        rows = [log.records[f"{obj.object_id}/{a}"] for a in range(config.incremental_attempts)]
-        successes = [bool(r["success"]) for r in rows]
+        rows = [log.records[f"{obj.object_id}/{a}"] for a in range(len(successes))]
         summary["objects"][obj.object_id] = {
             "class_name": obj.class_name,
             "success": successes,

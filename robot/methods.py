@@ -148,8 +148,33 @@ class IncrementalMethod:
         return base
 
 
+class FirstProposing:
+    """A chain of methods: the candidates of the first one that proposes any.
+
+    For baselines (``make_method("antipodal,heightmap")``): the antipodal one needs 1 cm of seen
+    surface between the fingers along the approach; of a tape roll 12 mm high, lying flat, the
+    camera sees the top 6 mm above segmentation's contact band, so it proposes nothing, where
+    the height map still pinches the roll's wall from above.
+    """
+
+    def __init__(self, methods) -> None:
+        self.methods = list(methods)
+        self.name = ",".join(m.name for m in self.methods)
+
+    def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        for method in self.methods:
+            proposals = method.propose(observation, rng)
+            if proposals.candidates:
+                break
+        return proposals
+
+
 def make_method(name: str, model=None, store=None):
-    """The method ``name`` (one of ``METHODS``); ``dgcm`` and ``fused`` need a model and store."""
+    """The method ``name`` (one of ``METHODS``, or several joined by commas: the first of them
+    that proposes anything, :class:`FirstProposing`); ``dgcm`` and ``fused`` need a model and
+    store."""
+    if "," in name:
+        return FirstProposing(make_method(n.strip(), model, store) for n in name.split(","))
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
     if name in ("dgcm", "fused") and (model is None or store is None):

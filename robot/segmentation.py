@@ -23,8 +23,10 @@ Steps of :func:`segment_object`:
    nearest the image centre (``pick='centre'``: the head looks at the object), among clusters of
    at least ``min_object_points`` points.
 
-The mask is full resolution. Points within ``min_height`` (1 cm) of the table are never in it:
-the object's bottom centimetre is lost to the contact band.
+The mask is full resolution. Points within ``min_height`` (6 mm) of the table are never in it:
+the object's bottom 6 mm are lost to the contact band. 6 mm is four standard deviations of the
+head camera's noise model (:func:`robot.scene.depth_noise`) at 1.1 m, so noisy table pixels stay
+out; 1 cm, the earlier value, left only the top 2 mm of a 12 mm tape roll.
 
 Frames and units: OpenCV camera frame, metres. A plane is ``(a, b, c, d)`` with
 ``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit normal pointing towards the camera, so ``d > 0``
@@ -289,7 +291,7 @@ def segment_object(
     ransac_iterations: int = 500,
     max_planes: int = 3,
     min_plane_fraction: float = 0.08,
-    min_height: float = 0.01,
+    min_height: float = 0.006,
     max_height: float = 0.5,
     hull_margin: float = 0.01,
     dbscan_eps: float = 0.02,

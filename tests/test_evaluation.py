@@ -4,7 +4,13 @@ import json
 
 import pytest
 
-from robot.evaluation import RecordLog, format_table, second_success_rate, success_table
+from robot.evaluation import (
+    RecordLog,
+    attempts_needed,
+    format_table,
+    second_success_rate,
+    success_table,
+)
 from robot.trial import TrialRecord
 
 
@@ -51,3 +57,19 @@ def test_success_table_counts_per_class_and_reasons():
 def test_rate_after_the_second_success(successes, expected):
     rate = second_success_rate(successes)
     assert rate == (pytest.approx(expected) if expected is not None else None)
+
+
+@pytest.mark.parametrize(
+    "successes, expected",
+    [
+        ([], 12),
+        ([False] * 12, 12),  # never two successes: stop at the minimum
+        ([True, True], 12),  # second success at attempt 1: ten more end at attempt 11
+        ([False, False, True, False, True], 15),  # second success at 4: attempts 5-14 follow
+        ([False] * 11 + [True, True], 22),  # at most minimum + window
+    ],
+)
+def test_the_incremental_run_goes_on_until_ten_attempts_follow_the_second_success(
+    successes, expected
+):
+    assert attempts_needed(successes, 12) == expected

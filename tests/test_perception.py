@@ -355,6 +355,47 @@ def test_heightmap_proposes_nothing_wider_than_the_hand():
         assert np.linalg.norm(offset - (offset @ UP) * UP) > 0.05
 
 
+def ring_cloud(inner: float, outer: float, height: float, spacing: float = 0.002):
+    """Visible (N, 3) points and normals of a flat ring (a tape roll lying on the table at its
+    centre), without the bottom 6 mm that segmentation leaves to the contact band."""
+    R = object_frame(0.0)
+    points, normals = [], []
+    for radius, outward in ((outer, 1.0), (inner, -1.0)):
+        n_around, n_up = int(2 * np.pi * radius / spacing), int(height / spacing)
+        a, h = np.meshgrid(
+            np.arange(n_around) * 2 * np.pi / n_around, (np.arange(n_up) + 0.5) * spacing
+        )
+        points.append(np.stack([radius * np.cos(a), radius * np.sin(a), h], -1).reshape(-1, 3))
+        normals.append(outward * np.stack([np.cos(a), np.sin(a), 0 * a], -1).reshape(-1, 3))
+    g = np.arange(-outer, outer, spacing) + spacing / 2
+    X, Y = np.meshgrid(g, g)
+    r2 = X**2 + Y**2
+    top = (r2 <= outer**2) & (r2 >= inner**2)
+    points.append(np.stack([X[top], Y[top], np.full(top.sum(), height)], -1))
+    normals.append(np.tile([0.0, 0.0, 1.0], (int(top.sum()), 1)))
+    local, local_normals = np.concatenate(points), np.concatenate(normals)
+    seen = local[:, 2] > 0.006
+    return facing_camera(local[seen] @ R.T + TABLE_CENTRE, local_normals[seen] @ R.T)
+
+
+def test_heightmap_pinches_the_wall_of_a_flat_tape_roll():
+    """A 12 mm tape roll: too little wall is seen for the antipodal baseline's 1 cm of visible
+    grip, but the height map pinches the 21 mm wall from above, one finger in the hole."""
+    inner, outer = 0.040, 0.061
+    points, normals = ring_cloud(inner, outer, 0.0123)
+    assert not antipodal_grasps(points, normals, TABLE_PLANE, rng=np.random.default_rng(0))
+    tops = [g for g in heightmap_grasps(points, TABLE_PLANE) if g.kind == "top"]
+    assert tops
+    assert_feasible(tops)
+    best = tops[0]
+    offset = best.T_cam_grasp[:3, 3] - TABLE_CENTRE
+    assert inner < np.linalg.norm(offset - (offset @ UP) * UP) < outer
+    assert outer - inner <= best.width <= outer - inner + 0.015
+    assert fingertip_heights(best).min() < 0.012  # the pads reach below the roll's top
+    radial = offset - (offset @ UP) * UP
+    assert angle_deg(best.T_cam_grasp[:3, 0], radial / np.linalg.norm(radial)) <= 25.0
+
+
 # ----------------------------------------------------------------------------- together
 
 

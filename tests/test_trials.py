@@ -91,3 +91,19 @@ def test_dgcm_trial_and_incremental_storage(tmp_path):
 def test_methods_that_need_experience_say_so(method):
     with pytest.raises(ValueError, match="needs a model"):
         make_method(method)
+
+
+def test_a_baseline_chain_falls_back_on_a_tape_roll():
+    """On a 12 mm tape roll lying on the table the antipodal baseline proposes nothing; the chain
+    "antipodal,heightmap" answers with the height map's grasps, and the trial holds the roll."""
+    scene = Scene(make_procedural("tape", 5, seed=0))
+    observation = evaluation.observe_on_table(scene, 11)
+    rng = np.random.default_rng(0)
+    assert not make_method("antipodal").propose(observation, rng).candidates
+    chain = make_method("antipodal,heightmap")
+    assert chain.name == "antipodal,heightmap"
+    proposals = chain.propose(observation, rng)
+    assert proposals.candidates and proposals.source == "heightmap"
+    record = run_trial(scene, chain, "tape-005/0", 0, 11)
+    assert record.success, record.reason
+    scene.close()

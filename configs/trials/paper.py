@@ -30,6 +30,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.incremental_objects = "pitcher,jar,tape"
     c.incremental_instances = (5,)
     c.incremental_attempts = 12
-    c.incremental_baseline = "antipodal"
+    # The baseline until DGCM-Net takes over: antipodal (the paper's GPD); the height map where
+    # it proposes nothing (a flat tape roll).
+    c.incremental_baseline = "antipodal,heightmap"
     c.switch_distance = 0.9  # use DGCM-Net once the nearest feature distance is below this
     return c
