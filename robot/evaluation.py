@@ -655,8 +655,9 @@ def run_semantic(
     config: ml_collections.ConfigDict, model_path: str, views: int = 12, experiences: int = 2
 ) -> dict:
     """Handle grasps of mugs as the only experiences: how often DGCM-Net's best grasp on an
-    unseen mug lands on its handle (within 3 cm of the handle annotation, approach within 15
-    degrees). Views whose handle is turned away from the camera are left out (counted)."""
+    unseen mug lands on its handle: ``on_handle_position``, its centre within 3 cm of the handle
+    annotation's; ``on_handle``, its approach also within 15 degrees of the annotation's. Views
+    whose handle is turned away from the camera are left out (counted)."""
     from dgcmjax.inference import load_model
     from dgcmjax.offline import evaluate
 
@@ -667,9 +668,11 @@ def run_semantic(
     visible = [[v for v in rows if handle_visible(v, S)] for rows in per_object]
     hidden = sum(len(a) - len(b) for a, b in zip(per_object, visible, strict=True))
     accuracy, records = evaluate(model, visible, experiences, "other-instances")
-    on_handle = [r["translation_error_m"] < 0.03 and r["rotation_error_deg"] < 15 for r in records]
+    near = [r["translation_error_m"] < 0.03 for r in records]
+    on_handle = [n and r["rotation_error_deg"] < 15 for n, r in zip(near, records, strict=True)]
     return {
         "on_handle": float(np.mean(on_handle)) if on_handle else None,
+        "on_handle_position": float(np.mean(near)) if near else None,
         "metric_vs_handle_grasp": accuracy["overall"],
         "queries": len(records),
         "views_with_handle_hidden": hidden,
