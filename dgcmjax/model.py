@@ -119,7 +119,9 @@ class SubpixelConvTranspose(nnx.ConvTranspose):
     are those of ``nnx.ConvTranspose``, so checkpoints and exported models are unchanged.
     """
 
-    def __init__(self, in_features: int, out_features: int, kernel: int, stride: int, *, rngs):
+    def __init__(
+        self, in_features: int, out_features: int, kernel: int, stride: int, *, rngs: nnx.Rngs
+    ) -> None:
         super().__init__(in_features, out_features, (kernel, kernel), strides=stride, rngs=rngs)
         taps, self.tap_lo = subpixel_taps(kernel, stride)
         self.taps = tuple(map(tuple, taps.tolist()))  # static: not part of the model's state

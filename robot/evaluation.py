@@ -469,12 +469,12 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         successes: list[bool] = []
         progress = tqdm(desc=obj.object_id, unit="try", total=config.incremental_attempts)
         while len(successes) < attempts_needed(successes, config.incremental_attempts):
-            attempt = len(successes)
             progress.total = attempts_needed(successes, config.incremental_attempts)
-            progress.update()
+            attempt = len(successes)
             trial_id = f"{obj.object_id}/{attempt}"
             if trial_id in log.records:
                 successes.append(bool(log.records[trial_id]["success"]))
+                progress.update()
                 continue
             seed = trial_seed(config, 500 + index, attempt)
             record = run_trial(
@@ -489,6 +489,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
             )
             log.append(record)
             successes.append(bool(record.success))
+            progress.update()
         progress.close()
         scene.close()
         db.close()

@@ -13,6 +13,7 @@ Every method maps one observation (head-camera depth, intrinsics, the segmentati
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -157,8 +158,10 @@ class FirstProposing:
     the height map still pinches the roll's wall from above.
     """
 
-    def __init__(self, methods) -> None:
+    def __init__(self, methods: Iterable) -> None:
         self.methods = list(methods)
+        if not self.methods:
+            raise ValueError("a method chain needs at least one method")
         self.name = ",".join(m.name for m in self.methods)
 
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
