@@ -5,7 +5,8 @@
 Prints and writes ``pairs_per_s`` (jitted train steps, after compilation), ``step_flops`` (XLA's
 cost analysis of one step), ``achieved_gflops``, ``matmul_gflops`` (a 2048^3 float32 matmul in
 the same run), ``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair
-pipeline alone, one thread) and ``devices``. The config's dataset is generated first if absent.
+pipeline alone, one thread, after a first batch that opens the shards) and ``devices``. The
+config's dataset is generated first if absent.
 """
 
 from __future__ import annotations
@@ -49,9 +50,10 @@ def run(config, steps: int, workdir: Path) -> dict:
         AugmentConfig(config.occlusion_max, config.noise_sigma),
     )
     pairs = config.batch_positive + config.batch_negative
+    batches = [sampler.batch(0)]  # opens the shards
     t = time.perf_counter()
-    batches = [sampler.batch(k) for k in range(steps + 1)]
-    loader = pairs * len(batches) / (time.perf_counter() - t)
+    batches += [sampler.batch(k) for k in range(1, steps + 1)]
+    loader = pairs * steps / (time.perf_counter() - t)
     mesh = training.device_mesh()
     graphdef, _, state, optimizer = training.build(config)
     step = training.make_step(graphdef, optimizer, mesh)

@@ -110,6 +110,7 @@ class PairSampler:
         return int(rng.choice(self.views[k]))
 
     def _positive(self, rng: np.random.Generator) -> tuple[dict, dict]:
+        """Candidates are tested on their visibility alone; only the chosen one is decoded."""
         while True:
             k = self.objects[int(rng.integers(len(self.objects)))]
             a = self.ds[self._view(rng, k)]
@@ -117,18 +118,17 @@ class PairSampler:
                 j = self._view(rng, k)
                 if j == a["sample_index"]:
                     continue
-                b = self.ds[j]
-                if is_positive_pair(a, b):
-                    return a, b
+                if is_positive_pair(a, self.ds.visibility(j)):
+                    return a, self.ds[j]
 
     def _negative(self, rng: np.random.Generator) -> tuple[dict, dict]:
         k = self.objects[int(rng.integers(len(self.objects)))]
         a = self.ds[self._view(rng, k)]
         if rng.uniform() < 0.5:  # the same object from a view sharing too little
             for _ in range(self.max_tries // 4):
-                b = self.ds[self._view(rng, k)]
-                if not is_positive_pair(a, b):
-                    return a, b
+                j = self._view(rng, k)
+                if not is_positive_pair(a, self.ds.visibility(j)):
+                    return a, self.ds[j]
         others = [o for o in self.objects if o != k] or [k]
         b = self.ds[self._view(rng, others[int(rng.integers(len(others)))])]
         if is_positive_pair(a, b):  # only one object and no negative view found
@@ -138,8 +138,10 @@ class PairSampler:
     def _noise(self, rng: np.random.Generator, image: np.ndarray, mask: np.ndarray) -> np.ndarray:
         if self.augment is None or self.augment.noise_sigma == 0:
             return image
-        noise = rng.normal(0.0, self.augment.noise_sigma, image.shape).astype(np.float32)
-        return image + noise * mask[..., None]
+        noisy = image.copy()  # noise on object pixels only: draw just those
+        noise = rng.standard_normal((int(mask.sum()), image.shape[-1]), dtype=np.float32)
+        noisy[mask] += np.float32(self.augment.noise_sigma) * noise
+        return noisy
 
     def _pair_images(self, rng: np.random.Generator, i: dict, e: dict, positive: bool):
         """Augmented (normals_i, normals_e, vdnoc_e, target, visible mask of i)."""

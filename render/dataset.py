@@ -80,6 +80,18 @@ class Dataset:
         shard, local = self.locate(i)
         return shard.local_meta(local)
 
+    def visibility(self, i: int) -> dict:
+        """What :func:`render.pairs.is_positive_pair` reads of sample ``i`` (``object_index`` and
+        the packed ``visible`` bits), without turning its images into arrays: pair samplers test
+        many candidate views and keep few."""
+        shard, local = self.locate(i)
+        meta = shard.local_meta(local)
+        return {
+            "object_index": int(meta["object_index"]),
+            "visible": shard.images(int(meta["sample_index"])).visible_bits,
+            "sample_index": int(meta["sample_index"]),
+        }
+
     def __getitem__(self, i: int) -> dict:
         shard, local = self.locate(i)
         meta = shard.local_meta(local)

@@ -54,6 +54,29 @@ def test_pair_batches_are_deterministic_and_labelled_right(smoke_data):
         assert (a.target[n][~kept] == 0).all() and (a.normals_i[n][full & ~kept] == 0).all()
 
 
+def test_input_noise_is_gaussian_on_object_pixels_only(smoke_data):
+    from dgcmjax.input_pipeline import AugmentConfig, PairSampler
+    from render.dataset import open_dataset
+
+    ds = open_dataset(smoke_data)
+    sampler = PairSampler(ds, range(len(ds.object_ids)), 8, 8, 0, AugmentConfig(0.0, 0.01))
+    batch = sampler.batch(3)
+    on, off = [], []
+    for n, (i, e) in enumerate(batch.sources[:8]):
+        image_i, image_e = ds[int(i)], ds[int(e)]
+        for got, clean, mask in (
+            (batch.normals_i[n], image_i["normals"], image_i["mask"]),
+            (batch.normals_e[n], image_e["normals"], image_e["mask"]),
+            (batch.vdnoc_e[n], image_e["vdnoc"], image_e["mask"]),
+        ):
+            on.append((got - clean)[mask])
+            off.append((got - clean)[~mask])
+        assert np.array_equal(batch.mask_i[n], image_i["mask"])  # nothing occluded
+    on, off = np.concatenate(on), np.concatenate(off)
+    assert (off == 0).all()
+    assert abs(on.mean()) < 1e-3 and 0.0095 < on.std() < 0.0105  # > 20k samples
+
+
 def test_resumed_run_follows_the_uninterrupted_trajectory(smoke_data, tmp_path):
     def run(workdir, steps):
         config = smoke(
