@@ -2,11 +2,13 @@
 
     python -m dgcmjax.bench --config configs/train/small.py --json bench.json [--steps 10]
 
-Prints and writes ``pairs_per_s`` (jitted train steps, after compilation), ``step_flops`` (XLA's
-cost analysis of one step), ``achieved_gflops``, ``matmul_gflops`` (a 2048^3 float32 matmul in
-the same run), ``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair
-pipeline alone, one thread, after a first batch that opens the shards) and ``devices``. The
-config's dataset is generated first if absent.
+Prints and writes ``pairs_per_s`` (jitted train steps, after compilation, with
+:mod:`dgcmjax.xla_cpu`'s ``xla_options``; ``pairs_per_s_xla_defaults``: the same steps compiled
+with XLA's defaults, in the same run), ``step_flops`` (XLA's cost analysis of one step),
+``achieved_gflops``, ``matmul_gflops`` (a 2048^3 float32 matmul in the same run),
+``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair pipeline alone, one
+thread, after a first batch that opens the shards) and ``devices``. The config's dataset is
+generated first if absent.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dgcmjax import training
+from dgcmjax import training, xla_cpu
 from dgcmjax.config import config_command_line, load_config
 from dgcmjax.input_pipeline import AugmentConfig, PairSampler
 from dgcmjax.trainer import ensure_dataset, split_objects
@@ -36,6 +38,25 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
         out = f(a)
     out.block_until_ready()
     return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
+
+
+def step_seconds(
+    config, mesh: jax.sharding.Mesh, device_batches: list, cpu_tuned: bool
+) -> tuple[float, float]:
+    """(seconds a step, XLA's FLOP count of a step) of the train step over ``device_batches``
+    (the first one warms up), compiled with or without :mod:`dgcmjax.xla_cpu`'s options."""
+    graphdef, _, state, optimizer = training.build(config)
+    step = training.make_step(graphdef, optimizer, mesh, cpu_tuned=cpu_tuned)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    cost = step.lower(state, device_batches[0]).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    state, metrics = step(state, device_batches[0])  # warm
+    jax.block_until_ready(metrics)
+    t = time.perf_counter()
+    for b in device_batches[1:]:
+        state, metrics = step(state, b)
+    jax.block_until_ready(metrics)
+    return (time.perf_counter() - t) / (len(device_batches) - 1), float(cost["flops"])
 
 
 def run(config, steps: int, workdir: Path) -> dict:
@@ -55,21 +76,9 @@ def run(config, steps: int, workdir: Path) -> dict:
     batches += [sampler.batch(k) for k in range(1, steps + 1)]
     loader = pairs * steps / (time.perf_counter() - t)
     mesh = training.device_mesh()
-    graphdef, _, state, optimizer = training.build(config)
-    step = training.make_step(graphdef, optimizer, mesh)
-    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     device_batches = [training.shard_batch(b.arrays(), mesh) for b in batches]
-    compiled = step.lower(state, device_batches[0]).compile()
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
-    flops = float(cost["flops"])
-    state, metrics = step(state, device_batches[0])  # warm
-    jax.block_until_ready(metrics)
-    t = time.perf_counter()
-    for b in device_batches[1:]:
-        state, metrics = step(state, b)
-    jax.block_until_ready(metrics)
-    seconds = (time.perf_counter() - t) / steps
+    seconds, flops = step_seconds(config, mesh, device_batches, cpu_tuned=True)
+    default_seconds, _ = step_seconds(config, mesh, device_batches, cpu_tuned=False)
     achieved = flops / seconds / 1e9
     peak = matmul_gflops()
     return {
@@ -82,6 +91,8 @@ def run(config, steps: int, workdir: Path) -> dict:
         "devices": len(jax.devices()),
         "device_kind": jax.devices()[0].device_kind,
         "pairs_per_s": pairs / seconds,
+        "xla_options": xla_cpu.compiler_options(),
+        "pairs_per_s_xla_defaults": pairs / default_seconds,
         "step_seconds": seconds,
         "step_flops": flops,
         "gflop_per_pair": flops / pairs / 1e9,

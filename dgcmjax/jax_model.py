@@ -9,11 +9,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from dgcmjax import xla_cpu
 from dgcmjax.export import restore_arrays
 from dgcmjax.model import DGCMNet, half
 from dgcmjax.numpy_model import ModelFileError, read_model_file
@@ -57,9 +57,9 @@ class JaxDGCMNet:
             return decoder.from_halves(code, geometry_skips, vdnoc_skips)
 
         self._state = state
-        self._geometry = jax.jit(geometry)
-        self._vdnoc = jax.jit(vdnoc)
-        self._decode = jax.jit(decode)
+        self._geometry = xla_cpu.jit(geometry)
+        self._vdnoc = xla_cpu.jit(vdnoc)
+        self._decode = xla_cpu.jit(decode)
 
     def encode_geometry(self, normals: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         f, skips = self._geometry(self._state, jnp.asarray(normals, jnp.float32))

@@ -28,7 +28,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from dgcmjax import losses
+from dgcmjax import losses, xla_cpu
 from dgcmjax.model import DGCMNet, ModelConfig
 
 State = dict[str, Any]
@@ -141,13 +141,18 @@ def _update(
 
 
 def make_step(
-    graphdef: nnx.GraphDef, optimizer: optax.GradientTransformation, mesh: jax.sharding.Mesh
+    graphdef: nnx.GraphDef,
+    optimizer: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+    cpu_tuned: bool = True,
 ):
-    """The jitted data-parallel step ``(state, batch) -> (state, metrics)``; state donated."""
+    """The jitted data-parallel step ``(state, batch) -> (state, metrics)``; state donated.
+    ``cpu_tuned``: compiled with :mod:`dgcmjax.xla_cpu`'s options (else XLA's defaults)."""
     replicated = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
-    return jax.jit(
+    return xla_cpu.jit(
         functools.partial(_update, graphdef, optimizer),
+        cpu_tuned=cpu_tuned,
         in_shardings=(replicated, data),
         out_shardings=(replicated, replicated),
         donate_argnums=0,
@@ -172,7 +177,7 @@ def make_sharded_step(
     mapped = jax.shard_map(
         per_device, mesh=mesh, in_specs=(P(), P("data")), out_specs=(P(), P()), check_vma=False
     )
-    return jax.jit(mapped, donate_argnums=0)
+    return xla_cpu.jit(mapped, donate_argnums=0)
 
 
 def device_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
@@ -250,14 +255,14 @@ def make_eval(eval_graphdef: nnx.GraphDef):
     def evaluate(params, batch_stats, batch: Batch):
         return pair_metrics(nnx.merge(eval_graphdef, params, batch_stats), batch)
 
-    return jax.jit(evaluate)
+    return xla_cpu.jit(evaluate)
 
 
 def make_encode(eval_graphdef: nnx.GraphDef):
     def encode(params, batch_stats, normals):
         return nnx.merge(eval_graphdef, params, batch_stats).encode(normals)
 
-    return jax.jit(encode)
+    return xla_cpu.jit(encode)
 
 
 def retrieval_accuracy(descriptors: np.ndarray, views: list[dict]) -> float:

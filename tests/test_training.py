@@ -54,6 +54,35 @@ def test_pair_batches_are_deterministic_and_labelled_right(smoke_data):
         assert (a.target[n][~kept] == 0).all() and (a.normals_i[n][full & ~kept] == 0).all()
 
 
+def test_the_cpu_tuned_step_computes_what_xla_defaults_compute(smoke_data):
+    """dgcmjax.xla_cpu only changes which kernels XLA runs: two steps compiled with and without
+    its options give the same losses and parameters."""
+    import jax
+
+    from dgcmjax import training, xla_cpu
+    from dgcmjax.input_pipeline import PairSampler
+    from render.dataset import open_dataset
+
+    config = smoke(smoke_data)
+    ds = open_dataset(smoke_data)
+    sampler = PairSampler(ds, range(len(ds.object_ids)), 8, 8, seed=0)
+    mesh = training.device_mesh(1)
+    batches = [training.shard_batch(sampler.batch(k).arrays(), mesh) for k in range(2)]
+    runs = []
+    for tuned in (True, False):
+        graphdef, _, state, optimizer = training.build(config)
+        step = training.make_step(graphdef, optimizer, mesh, cpu_tuned=tuned)
+        losses = []
+        for batch in batches:
+            state, metrics = step(state, batch)
+            losses.append(float(metrics["loss"]))
+        runs.append((losses, state["params"]))
+    assert set(xla_cpu.compiler_options()) <= {xla_cpu.OPTION}
+    np.testing.assert_allclose(runs[0][0], runs[1][0], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(runs[0][1]), jax.tree.leaves(runs[1][1]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+
 def test_input_noise_is_gaussian_on_object_pixels_only(smoke_data):
     from dgcmjax.input_pipeline import AugmentConfig, PairSampler
     from render.dataset import open_dataset
