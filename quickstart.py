@@ -90,7 +90,6 @@ def propose_from_experience(out: Path) -> None:
 
     from dgcmjax.clustering import grasp_error
     from dgcmjax.drawing import proposal_sheet
-    from dgcmjax.experience import group_from_image
     from dgcmjax.experience_db import ExperienceDB
     from dgcmjax.inference import load_model, model_fingerprint
     from dgcmjax.offline import render_views
@@ -109,18 +108,7 @@ def propose_from_experience(out: Path) -> None:
         out / "experiences", model_fingerprint(model_path), model.config.descriptor_dim, size
     ) as db:
         for stored, _ in views:
-            db.add_group(
-                group_from_image(
-                    model,
-                    stored.depth,
-                    stored.mask,
-                    HSR_HEAD.K,
-                    stored.T_cam_grasp,
-                    stored.width,
-                    object_id=stored.object_id,
-                    class_name=stored.class_name,
-                )
-            )
+            db.add_group(stored.experience_group(model))
         print(f"experience database: {len(db)} rows in {out / 'experiences'}")
         proposer = GraspProposer(model, db)
         for _, query in views:

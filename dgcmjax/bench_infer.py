@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dgcmjax.experience import group_from_image
 from dgcmjax.inference import NUMPY_MODULE, load_model, model_fingerprint
 from dgcmjax.offline import RandomViews
 from render.camera import HSR_HEAD
@@ -43,19 +42,7 @@ def build_database(directory: Path, model, model_path: Path, rows: int, source: 
     groups = -(-rows // 5)
     for g in tqdm(range(groups), desc="experiences", unit="group"):
         v = source.view(g)
-        db.add_group(
-            group_from_image(
-                model,
-                v.depth,
-                v.mask,
-                HSR_HEAD.K,
-                v.T_cam_grasp,
-                v.width,
-                object_id=v.object_id,
-                class_name=v.class_name,
-                source="bench",
-            )
-        )
+        db.add_group(v.experience_group(model, source="bench"))
     return db
 
 

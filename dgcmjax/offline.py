@@ -53,6 +53,21 @@ class View:
     T_cam_grasp: np.ndarray
     width: float
 
+    def experience_group(self, model, **labels) -> list:
+        """This view and its grasp as one experience group (:func:`group_from_image` with the
+        head camera's intrinsics), labelled with its object and class; ``labels`` as there."""
+        return group_from_image(
+            model,
+            self.depth,
+            self.mask,
+            HSR_HEAD.K,
+            self.T_cam_grasp,
+            self.width,
+            object_id=self.object_id,
+            class_name=self.class_name,
+            **labels,
+        )
+
 
 def annotation_grasp(obj: ObjectModel, kind: str = "top"):
     """The class's canonical grasp of ``kind``: its first annotation of that kind (for 'top',
@@ -113,19 +128,7 @@ def build_store(model, per_object: list[list[View]], n: int, keep=None):
         for v in views[:n]:
             if keep is not None and not keep(v):
                 continue
-            store.add_group(
-                group_from_image(
-                    model,
-                    v.depth,
-                    v.mask,
-                    HSR_HEAD.K,
-                    v.T_cam_grasp,
-                    v.width,
-                    keep_image=False,
-                    object_id=v.object_id,
-                    class_name=v.class_name,
-                )
-            )
+            store.add_group(v.experience_group(model, keep_image=False))
     return store
 
 

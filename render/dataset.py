@@ -89,7 +89,6 @@ class Dataset:
         return {
             "object_index": int(meta["object_index"]),
             "visible": shard.images(int(meta["sample_index"])).visible_bits,
-            "sample_index": int(meta["sample_index"]),
         }
 
     def __getitem__(self, i: int) -> dict:

@@ -101,6 +101,11 @@ class ExecutionConfig:
     max_waypoint_jump: float = 0.5
     observe_every: float = 1.0 / 30.0
 
+    def opening(self, width: float) -> float:
+        """The hand's opening for a grasp ``width`` wide: ``width + open_margin``, at most
+        ``MAX_OPENING`` (metres; a negative width counts as 0)."""
+        return float(min(MAX_OPENING, max(float(width), 0.0) + self.open_margin))
+
 
 @dataclass(frozen=True)
 class GraspOutcome:
@@ -432,7 +437,7 @@ class _Trial:
         sim0 = self.data.time
         gap, lifted, clearance = float("nan"), 0.0, float("nan")
         try:
-            opening = float(min(MAX_OPENING, max(width, 0.0) + cfg.open_margin))
+            opening = cfg.opening(width)
             move, approach = self._timed("plan", self.plan, T_grasp, opening)
             self.data.ctrl[self.hsr.actuator_id[HAND_ACTUATOR]] = opening
             self._timed("move", self._drive, move, 1.0, "the move to the pre-grasp")
@@ -502,7 +507,7 @@ def check_grasp(
     try:
         T = _validated_pose(T_world_grasp)
         trial = _Trial(scene, cfg, ik or WholeBodyIK(scene.model, scene.hsr))
-        trial.plan(T, float(min(MAX_OPENING, max(float(width), 0.0) + cfg.open_margin)))
+        trial.plan(T, cfg.opening(width))
     except TrialAbort as abort:
         return abort.reason
     except Exception:  # a malformed grasp is a verdict, not a crash

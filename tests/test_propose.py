@@ -9,7 +9,6 @@ from PIL import Image
 
 from dgcmjax import propose
 from dgcmjax.clustering import grasp_error
-from dgcmjax.experience import group_from_image
 from dgcmjax.experience_db import ExperienceDB
 from dgcmjax.inference import load_model, model_fingerprint
 from dgcmjax.offline import annotation_grasp, render_views
@@ -36,18 +35,7 @@ def database(tmp_path_factory, views):
     )
     for per_object in views:
         v = per_object[0]
-        db.add_group(
-            group_from_image(
-                model,
-                v.depth,
-                v.mask,
-                HSR_HEAD.K,
-                v.T_cam_grasp,
-                v.width,
-                object_id=v.object_id,
-                class_name=v.class_name,
-            )
-        )
+        db.add_group(v.experience_group(model))
     db.close()
     return directory
 
