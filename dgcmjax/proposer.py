@@ -3,12 +3,16 @@
 The paper's pipeline (Fig. "grasp proposal"): preprocess the view (the very crop, normals and
 VD-NOC code of ``render/``), encode f_i, retrieve the k nearest experiences by descriptor
 distance, decode V_{i;e} for each, transfer each experience's grasp (:mod:`dgcmjax.transfer`),
-cluster (:mod:`dgcmjax.clustering`). Works with either inference backend and any experience
+cluster (:mod:`dgcmjax.clustering`), and open each cluster's mean grasp as wide as its
+narrowest member, widened until both fingers land in free space
+(:func:`dgcmjax.transfer.fitted_width`: the widest member's opening, the clustering's own choice,
+let openings grow with every stored success). Works with either inference backend and any experience
 store with ``knn`` and ``get_many`` (the on-disk ``ExperienceDB`` or :class:`MemoryExperiences`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -23,11 +27,35 @@ from dgcmjax.transfer import (
     GraspProposal,
     TransferFailure,
     TransferSettings,
+    fitted_width,
     transfer_grasp,
 )
 from render.preprocess import Crop, preprocess
 
 NEAREST_K = 10  # paper: experiences retrieved per input
+
+
+def refit_widths(
+    clusters: Sequence[GraspCluster],
+    proposals: Sequence[GraspProposal],
+    object_points: np.ndarray,
+    settings: TransferSettings = DEFAULT_SETTINGS,
+) -> list[GraspCluster]:
+    """The clusters, each opened as wide as its narrowest member and widened until both fingers
+    land in free space at the cluster's mean pose (:func:`dgcmjax.transfer.fitted_width` on the
+    input's (N, 3) camera-frame object points, metres)."""
+    return [
+        dataclasses.replace(
+            c,
+            width=fitted_width(
+                object_points,
+                c.T_cam_grasp,
+                min(proposals[k].width for k in c.members),
+                settings,
+            ),
+        )
+        for c in clusters
+    ]
 
 
 class ExperienceStore(Protocol):
@@ -172,6 +200,7 @@ class GraspProposer:
             [p.width for p in proposals],
             [p.score for p in proposals],
         )
+        clusters = refit_widths(clusters, proposals, crop.points[crop.mask], self.settings)
         tick("cluster")
         return ProposalResult(
             crop,

@@ -22,8 +22,9 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    kept (``icp_mode='translation'``; ``'full'`` is the paper's).
 5. Stand-off: the grasp moves along its approach so that the first input surface inside its
    closing footprint lies as far from the origin as e's did (e's finger depth is kept).
-6. Score ``exp(-||f_i - f_e||)``; width: e's, or i's measured extent + margin when wider,
-   rejected above the gripper's opening.
+6. Score ``exp(-||f_i - f_e||)``; width: e's, widened until both fingers land in free space
+   (:func:`opening_width`: a ring's wall pinch stays a pinch), rejected above the gripper's
+   opening.
 
 Frames: camera frame (OpenCV), metres; poses (4, 4) ``T_cam_grasp``; gripper frame as DESIGN.md
 section 2 (z approach, x closing).
@@ -50,12 +51,14 @@ class ClosingRegion:
 
     ``|x| <= width / 2 + slack`` (closing axis), ``|y| <= half_depth`` (across the pads) and
     ``-reach <= z <= pad`` (along the approach: from the palm side of the fingers to their tips).
+    ``finger`` is a finger's thickness along x (the opening must leave it free space).
     """
 
     half_depth: float = 0.02
     reach: float = 0.05
     pad: float = 0.01
     slack: float = 0.005
+    finger: float = 0.008  # a finger's thickness along the closing axis
 
 
 REGION = ClosingRegion()
@@ -89,6 +92,27 @@ def roi_mask(
     roi = np.zeros(mask.shape, dtype=bool)
     roi[mask] = in_closing_region(in_gripper(points[mask], T_cam_grasp), width, region)
     return roi
+
+
+def opening_width(
+    local: np.ndarray, min_width: float, margin: float, region: ClosingRegion = REGION
+) -> float:
+    """The narrowest opening, at least ``min_width``, whose two fingers land in free space.
+
+    A finger opened to ``w`` sweeps ``w / 2 <= |x| <= w / 2 + finger`` of the closing region;
+    while object points (``local``: (N, 3) gripper-frame, those already inside the closing
+    region) lie in that slab, the opening grows to clear them by ``margin / 2`` a side. So a
+    pinch of a ring's wall opens around the wall only (the fingers fit into the hole) rather than
+    spanning the ring, and a solid body's opening covers its whole extent plus ``margin``.
+    Returns metres (possibly above the gripper's opening: the caller rejects).
+    """
+    x = np.sort(np.abs(local[:, 0]))
+    half = min_width / 2
+    while True:
+        blocking = x[(x >= half) & (x <= half + region.finger)]
+        if not len(blocking):
+            return 2 * half
+        half = float(blocking.max()) + margin / 2
 
 
 def surface_offset(
@@ -237,6 +261,19 @@ class TransferSettings:
 DEFAULT_SETTINGS = TransferSettings()
 
 
+def fitted_width(
+    object_points: np.ndarray,
+    T_cam_grasp: np.ndarray,
+    min_width: float,
+    settings: TransferSettings,
+) -> float:
+    """:func:`opening_width` of a grasp on an input's (N, 3) camera-frame object points (metres),
+    counting the points inside the closing region of the gripper's full opening."""
+    local = in_gripper(object_points, T_cam_grasp)
+    between = in_closing_region(local, settings.max_width, settings.region)
+    return opening_width(local[between], min_width, GRASP_MARGIN, settings.region)
+
+
 def align_experience(
     object_points: np.ndarray,
     values: np.ndarray,
@@ -305,11 +342,7 @@ def transfer_grasp(
     if offset_e is None or offset_i is None:
         return TransferFailure("no-surface", e.id)
     grasp[:3, 3] += (offset_i - offset_e) * grasp[:3, 2]
-    local = in_gripper(object_points, grasp)
-    between = in_closing_region(local, settings.max_width, region)
-    width = e.width
-    if between.any():
-        width = max(width, float(2 * np.abs(local[between, 0]).max() + GRASP_MARGIN))
+    width = fitted_width(object_points, grasp, e.width, settings)
     if width > settings.max_width:
         return TransferFailure("too-wide", e.id)
     roi_input = np.zeros(input_mask.shape, dtype=bool)

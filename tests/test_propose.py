@@ -8,13 +8,14 @@ from conftest import BUNDLED_MODEL
 from PIL import Image
 
 from dgcmjax import propose
-from dgcmjax.clustering import grasp_error
+from dgcmjax.clustering import cluster_grasps, grasp_error
 from dgcmjax.experience_db import ExperienceDB
 from dgcmjax.inference import load_model, model_fingerprint
 from dgcmjax.offline import annotation_grasp, render_views
-from dgcmjax.proposer import GraspProposer, MemoryExperiences
+from dgcmjax.proposer import GraspProposer, MemoryExperiences, refit_widths
+from dgcmjax.transfer import GraspProposal
 from render.camera import HSR_HEAD
-from render.objects import make_procedural
+from render.objects import GRASP_MARGIN, make_procedural
 
 
 @pytest.fixture(scope="module")
@@ -208,3 +209,36 @@ def test_an_empty_store_proposes_nothing(views):
         v.depth, v.mask, HSR_HEAD.K
     )
     assert result.best is None and result.proposals == [] and result.nearest_distance == np.inf
+
+
+def _two_walls(spacing: float = 0.002) -> np.ndarray:
+    """(N, 3) camera-frame points of the tops of two straight 1 cm walls 6 cm apart (a ring's
+    section through its axis, 0.03 <= |x| <= 0.04 m, |y| <= 5 cm), 1 m from the camera."""
+    xs = np.concatenate([np.arange(0.03, 0.0401, spacing), -np.arange(0.03, 0.0401, spacing)])
+    x, y = (a.ravel() for a in np.meshgrid(xs, np.arange(-0.05, 0.0501, spacing)))
+    return np.stack([x, y, np.ones_like(x)], axis=1)
+
+
+def test_a_clusters_opening_is_its_narrowest_member_fitted_at_its_pose():
+    # Grasps approach along the camera's +z, centred on one wall (x = 3.5 cm), closing across it,
+    # 5 mm in front of its top.
+    points = _two_walls()
+    T = np.eye(4)
+    T[:3, 3] = [0.035, 0.0, 0.995]
+
+    def member(width: float) -> GraspProposal:
+        return GraspProposal(T.copy(), width, score=0.5)
+
+    # Two members: a 2 cm pinch, and the same pose widened by a misplaced transfer to 8 cm. The
+    # clustering keeps the widest; the refit keeps the pinch, whose fingers (5 mm either side of
+    # the wall) land in free space.
+    pinch, wide = member(0.02), member(0.08)
+    clusters = cluster_grasps([p.T_cam_grasp for p in (pinch, wide)], [0.02, 0.08], [0.5, 0.5])
+    assert len(clusters) == 1 and clusters[0].width == pytest.approx(0.08)
+    (refit,) = refit_widths(clusters, [pinch, wide], points)
+    assert refit.width == pytest.approx(0.02)
+    assert refit.members == clusters[0].members
+    # A member narrower than the wall: the opening grows over the wall (1 cm, sampled every 2 mm)
+    # plus the margin, and no further (the 6 cm gap leaves the fingers room).
+    (grown,) = refit_widths(cluster_grasps([T], [0.004], [0.5]), [member(0.004)], points)
+    assert 0.01 + GRASP_MARGIN - 0.002 <= grown.width <= 0.01 + GRASP_MARGIN + 0.002

@@ -19,13 +19,14 @@ from dgcmjax.inference import load_model
 from dgcmjax.transfer import (
     GraspProposal,
     kabsch,
+    opening_width,
     roi_mask,
     transfer_grasp,
     trimmed_kabsch,
     view_points,
 )
 from render.camera import HSR_HEAD
-from render.objects import grasps_at_scale, make_procedural
+from render.objects import GRASP_MARGIN, grasps_at_scale, make_procedural
 from render.poses import ViewParams, pose_from_view
 from render.preprocess import preprocess, to_vdnoc
 from render.view_scene import ObjectViewRenderer
@@ -90,6 +91,39 @@ def test_oracle_transfer_recovers_the_grasp_under_new_pose_and_scale(mug_views):
         assert proposal.roi_input.sum() >= e.roi.sum() // 2
 
 
+def test_a_ring_wall_pinch_transfers_as_a_pinch():
+    """A tape roll's wall pinch (2.2 cm across a 1 cm wall; the hole is 5.6 cm wide) carried onto
+    a new pose and scale keeps its opening: the fingers fit into the hole. The rule before counted
+    every point within the gripper's full opening, the far wall too, and found it too wide."""
+    tape = make_procedural("tape", 14, seed=0)
+    pinch = next(g for g in tape.grasps if g.kind == "top" and g.width < 0.05)
+    renderer = ObjectViewRenderer([tape], HSR_HEAD.width, HSR_HEAD.height)
+    views = []
+    for view, scale in [
+        (ViewParams(0.9, 0.2, 0.1, 1.1, (300, 250)), np.ones(3)),
+        (ViewParams(0.8, 1.2, -0.2, 1.2, (340, 230)), np.full(3, 1.05)),
+    ]:
+        T = pose_from_view(view, K)
+        depth = renderer.depth(0, T, scale, K)
+        crop = preprocess(depth, depth > 0, K, size=64)
+        grasp = grasps_at_scale([pinch], scale)[0]
+        views.append((T, scale, crop, T @ grasp.T_obj_grasp, grasp.width))
+    renderer.close()
+    T_e, scale_e, crop_e, grasp_e, width_e = views[0]
+    _, _, crop_i, grasp_i, width_i = views[1]
+    e = build_group(load_model(BUNDLED), crop_e, grasp_e, width_e, rotations_deg=(0.0,))[0]
+    e.id = 0
+    v = np.zeros_like(crop_i.points)
+    v[crop_i.mask] = to_vdnoc(
+        oracle_vdnoc(views[1], (T_e, scale_e, np.eye(3))), e.vdnoc_center, e.vdnoc_extent
+    )
+    proposal = transfer_grasp(crop_i.points, crop_i.mask, v, e, distance=0.5)
+    assert isinstance(proposal, GraspProposal), proposal
+    dt, dr = grasp_distance(proposal.T_cam_grasp, grasp_i)
+    assert dt < 0.005 and dr < 3.0, (dt, dr)
+    assert width_e <= proposal.width <= max(width_e, width_i) + GRASP_MARGIN, proposal.width
+
+
 def test_rotated_duplicates_show_the_same_surface_rolled(mug_views):
     _, _, crop, grasp, width = mug_views[0]
     points = view_points(crop.depth, crop.mask, crop.K_crop)
@@ -126,6 +160,28 @@ def test_kabsch_and_its_trimmed_form_recover_a_rotation():
     assert grasp_distance(pose(kabsch(source, noisy), 0), pose(R, 0))[1] > 1.0
     R_trim = trimmed_kabsch(source, noisy, trim=0.2)
     assert grasp_distance(pose(R_trim, 0), pose(R, 0))[1] < 0.01
+
+
+def _slab(x0: float, x1: float, n: int = 50) -> np.ndarray:
+    """(n, 3) gripper-frame points spread over x0 <= x <= x1 (y = z = 0)."""
+    return np.stack([np.linspace(x0, x1, n), np.zeros(n), np.zeros(n)], axis=1)
+
+
+def test_opening_width_lets_the_fingers_into_free_space():
+    margin = GRASP_MARGIN
+    wall = _slab(-0.005, 0.005)
+    # A ring's wall pinched with a 2 cm opening, the far wall 7 cm away: the fingers fit into
+    # the hole, the opening stays.
+    ring = np.concatenate([wall, _slab(-0.075, -0.065)])
+    assert opening_width(ring, 0.02, margin) == pytest.approx(0.02)
+    # A solid 8 cm body: the opening covers it plus the margin.
+    assert opening_width(_slab(-0.04, 0.04), 0.02, margin) == pytest.approx(0.08 + margin)
+    # A second wall 12-16 mm from the centre lies under a finger opened to 2 cm (its 8 mm slab
+    # spans 10-18 mm): the opening grows past it, to 2 * (16 + 5) mm.
+    near = np.concatenate([wall, _slab(-0.016, -0.012)])
+    assert opening_width(near, 0.02, margin) == pytest.approx(2 * (0.016 + margin / 2))
+    # Nothing between the fingers: the experience's opening.
+    assert opening_width(np.zeros((0, 3)), 0.05, margin) == pytest.approx(0.05)
 
 
 def test_roi_is_the_surface_between_the_fingers():
