@@ -29,7 +29,8 @@ import numpy as np
 from flax import nnx
 
 from dgcmjax.model_config import ModelConfig
-from dgcmjax.same_layers import max_pool_3x3_s2, transpose_same_pad_before
+from dgcmjax.pooling import max_pool_3x3_s2
+from dgcmjax.same_layers import transpose_same_pad_before
 
 Array = jax.Array
 
@@ -216,7 +217,7 @@ class GeometryEncoder(nnx.Module):
         slope = self.cfg.leaky_slope
         x = jax.nn.relu(self.stem_bn(self.stem(x)))
         skips = [x]  # S/2
-        x = max_pool_3x3_s2(x, jnp)
+        x = max_pool_3x3_s2(x)
         for i, block in enumerate(self.blocks):
             x = block(x)
             if i + 1 in self.stage_ends:

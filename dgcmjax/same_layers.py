@@ -27,21 +27,23 @@ def transpose_same_pad_before(kernel: int, stride: int) -> int:
     return kernel - 1 if stride > kernel - 1 else -(-(kernel + stride - 2) // 2)
 
 
-def max_pool_3x3_s2(x: Any, xp: ModuleType) -> Any:
-    """SAME 3x3 max pool of stride 2, padding counting as -inf: (B, H, W, C) -> (B, ceil(H/2),
-    ceil(W/2), C), as the maximum of nine strided slices.
-
-    With ``xp = jax.numpy`` its gradient is a chain of selects: XLA's gradient of
-    ``nnx.max_pool`` on CPU (a reduce-window carrying four index arrays) cost about 30 ms of a
-    300 ms training step of the small config.
-    """
+def pool_windows(x: Any, xp: ModuleType) -> list[Any]:
+    """The nine (B, ceil(H/2), ceil(W/2), C) strided views of (B, H, W, C) ``x``, padded SAME with
+    -inf, whose elementwise maximum is the 3x3 stride-2 max pool; kernel offsets (a, c) in
+    row-major order (view ``3 * a + c`` starts at padded row a, column c)."""
     H, W = x.shape[1:3]
     rows, cols = same_padding(H, 3, 2), same_padding(W, 3, 2)
     padded = xp.pad(x, ((0, 0), rows, cols, (0, 0)), constant_values=-xp.inf)
     Ho, Wo = -(-H // 2), -(-W // 2)
-    out = padded[:, 0 : 2 * Ho : 2, 0 : 2 * Wo : 2]
-    for a in range(3):
-        for c in range(3):
-            if a or c:
-                out = xp.maximum(out, padded[:, a : a + 2 * Ho : 2, c : c + 2 * Wo : 2])
+    return [padded[:, a : a + 2 * Ho : 2, c : c + 2 * Wo : 2] for a in range(3) for c in range(3)]
+
+
+def max_pool_3x3_s2(x: Any, xp: ModuleType) -> Any:
+    """SAME 3x3 max pool of stride 2, padding counting as -inf: (B, H, W, C) -> (B, ceil(H/2),
+    ceil(W/2), C), as the maximum of the nine :func:`pool_windows`. (The Flax model trains
+    through :func:`dgcmjax.pooling.max_pool_3x3_s2`, the same values with a cheaper gradient.)"""
+    windows = pool_windows(x, xp)
+    out = windows[0]
+    for window in windows[1:]:
+        out = xp.maximum(out, window)
     return out

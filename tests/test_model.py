@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from dgcmjax import pooling
 from dgcmjax.model import Conv, DGCMNet, ModelConfig, SubpixelConvTranspose
 from dgcmjax.same_layers import max_pool_3x3_s2
 
@@ -84,12 +85,21 @@ def test_pointwise_conv_equals_flax(stride, size):
 
 
 @pytest.mark.parametrize("size", [(8, 8), (7, 5)])
-def test_max_pool_equals_flax_in_jax_and_numpy(size):
-    x = jax.random.normal(jax.random.key(3), (2, *size, 4))  # no ties: one gradient answer
+@pytest.mark.parametrize("ties", [False, True])
+def test_max_pool_equals_flax_in_jax_and_numpy(size, ties):
+    x = jax.random.normal(jax.random.key(3), (2, *size, 4))
+    if ties:  # few distinct values: most windows hold their maximum more than once
+        x = jnp.round(2 * x) / 2
     flax = lambda x: nnx.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")  # noqa: E731
-    ours = lambda x: max_pool_3x3_s2(x, jnp)  # noqa: E731
-    assert jnp.array_equal(ours(x), flax(x))
+    assert jnp.array_equal(pooling.max_pool_3x3_s2(x), flax(x))
+    assert jnp.array_equal(max_pool_3x3_s2(x, jnp), flax(x))
     assert np.array_equal(max_pool_3x3_s2(np.asarray(x), np), np.asarray(flax(x)))
     probe = jax.random.normal(jax.random.key(4), flax(x).shape)
-    grad = [jax.grad(lambda x, f=f: jnp.sum(f(x) * probe))(x) for f in (ours, flax)]
-    assert jnp.array_equal(grad[0], grad[1])
+    grads = [
+        jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) * probe)))(x)
+        for f in (pooling.max_pool_3x3_s2, flax)
+    ]
+    # Each output's cotangent goes to one input, the first maximal one in the window (as XLA's
+    # select_and_scatter), ties included; an input shared by windows sums theirs (in another
+    # order: float rounding).
+    np.testing.assert_allclose(grads[0], grads[1], rtol=0, atol=1e-6)
