@@ -40,24 +40,34 @@ def pose(R: np.ndarray, t) -> np.ndarray:
     return T
 
 
+def two_views(obj, grasp, views) -> list[tuple]:
+    """(T_cam_obj, scale, 64 px crop, T_cam_grasp, width) of ``obj`` rendered in each
+    (ViewParams, (3,) scale) of ``views``, with ``grasp`` at that scale."""
+    renderer = ObjectViewRenderer([obj], HSR_HEAD.width, HSR_HEAD.height)
+    out = []
+    for view, scale in views:
+        T = pose_from_view(view, K)
+        depth = renderer.depth(0, T, scale, K)
+        crop = preprocess(depth, depth > 0, K, size=64)
+        scaled = grasps_at_scale([grasp], scale)[0]
+        out.append((T, scale, crop, T @ scaled.T_obj_grasp, scaled.width))
+    renderer.close()
+    return out
+
+
 @pytest.fixture(scope="module")
 def mug_views():
     """A mug (not symmetric: it has a handle) seen in two poses at two scales, its top grasp."""
     mug = make_procedural("mug", 0, seed=3)
     top = next(g for g in mug.grasps if g.kind == "top")
-    renderer = ObjectViewRenderer([mug], HSR_HEAD.width, HSR_HEAD.height)
-    views = []
-    for view, scale in [
-        (ViewParams(0.3, 0.5, 0.1, 1.2, (300, 250)), np.ones(3)),
-        (ViewParams(1.1, 0.3, -0.2, 1.4, (350, 220)), np.array([1.1, 1.1, 1.05])),
-    ]:
-        T = pose_from_view(view, K)
-        depth = renderer.depth(0, T, scale, K)
-        crop = preprocess(depth, depth > 0, K, size=64)
-        grasp = grasps_at_scale([top], scale)[0]
-        views.append((T, scale, crop, T @ grasp.T_obj_grasp, grasp.width))
-    renderer.close()
-    return views
+    return two_views(
+        mug,
+        top,
+        [
+            (ViewParams(0.3, 0.5, 0.1, 1.2, (300, 250)), np.ones(3)),
+            (ViewParams(1.1, 0.3, -0.2, 1.4, (350, 220)), np.array([1.1, 1.1, 1.05])),
+        ],
+    )
 
 
 def oracle_vdnoc(input_view, experience) -> np.ndarray:
@@ -97,18 +107,14 @@ def test_a_ring_wall_pinch_transfers_as_a_pinch():
     every point within the gripper's full opening, the far wall too, and found it too wide."""
     tape = make_procedural("tape", 14, seed=0)
     pinch = next(g for g in tape.grasps if g.kind == "top" and g.width < 0.05)
-    renderer = ObjectViewRenderer([tape], HSR_HEAD.width, HSR_HEAD.height)
-    views = []
-    for view, scale in [
-        (ViewParams(0.9, 0.2, 0.1, 1.1, (300, 250)), np.ones(3)),
-        (ViewParams(0.8, 1.2, -0.2, 1.2, (340, 230)), np.full(3, 1.05)),
-    ]:
-        T = pose_from_view(view, K)
-        depth = renderer.depth(0, T, scale, K)
-        crop = preprocess(depth, depth > 0, K, size=64)
-        grasp = grasps_at_scale([pinch], scale)[0]
-        views.append((T, scale, crop, T @ grasp.T_obj_grasp, grasp.width))
-    renderer.close()
+    views = two_views(
+        tape,
+        pinch,
+        [
+            (ViewParams(0.9, 0.2, 0.1, 1.1, (300, 250)), np.ones(3)),
+            (ViewParams(0.8, 1.2, -0.2, 1.2, (340, 230)), np.full(3, 1.05)),
+        ],
+    )
     T_e, scale_e, crop_e, grasp_e, width_e = views[0]
     _, _, crop_i, grasp_i, width_i = views[1]
     e = build_group(load_model(BUNDLED), crop_e, grasp_e, width_e, rotations_deg=(0.0,))[0]
