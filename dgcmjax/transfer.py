@@ -12,13 +12,14 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    each side de-normalised with its own view's eq. 1 (on the normalised values it is not a
    rotation when the views' extents differ, since eq. 1 scales each axis separately), and on all
    the object's correspondences rather than the ROI's (a top grasp's ROI is a thin strip whose
-   orientation is poorly fixed by noisy predictions: 0.94 against 1.0 accuracy with the bundled
-   model). ``TransferSettings(rotation_region='roi')`` restores the paper's.
+   orientation is poorly fixed by noisy predictions: 0.94 against 1.0 accuracy with the
+   4,000-step model bundled before; the README has the current model's figures).
+   ``TransferSettings(rotation_region='roi')`` restores the paper's.
 3. Translation: the difference of the mid-range centres ((max + min) / 2, as eq. 1) of the two
    corresponding ROI point sets, in metres, after the rotation.
 4. ICP (Open3D, point-to-point) of e's ROI points onto i's object points, from that start. On a
    rim or a cylinder the ROI slides freely about the symmetry axis and ICP then turns the grasp
-   (measured: accuracy 0.94 with, 1.0 without), so by default only the position ICP finds is
+   (measured with that model: accuracy 0.94 with, 1.0 without), so by default only the position ICP finds is
    kept (``icp_mode='translation'``; ``'full'`` is the paper's).
 5. Stand-off: the grasp moves along its approach so that the first input surface inside its
    closing footprint lies as far from the origin as e's did (e's finger depth is kept).
