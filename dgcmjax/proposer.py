@@ -3,11 +3,11 @@
 The paper's pipeline (Fig. "grasp proposal"): preprocess the view (the very crop, normals and
 VD-NOC code of ``render/``), encode f_i, retrieve the k nearest experiences by descriptor
 distance, decode V_{i;e} for each, transfer each experience's grasp (:mod:`dgcmjax.transfer`),
-cluster (:mod:`dgcmjax.clustering`), and open each cluster's mean grasp as wide as its
-narrowest member, widened until both fingers land in free space
-(:func:`dgcmjax.transfer.fitted_width`: the widest member's opening, the clustering's own choice,
-let openings grow with every stored success). Works with either inference backend and any experience
-store with ``knn`` and ``get_many`` (the on-disk ``ExperienceDB`` or :class:`MemoryExperiences`).
+cluster (:mod:`dgcmjax.clustering`), then open each cluster's mean grasp as wide as its
+narrowest member, widened until both fingers land in free space (:func:`refit_widths`). The
+clustering's own width, its widest member's, let the openings grow with every success stored as
+experience. Works with either inference backend and any experience store with ``knn`` and
+``get_many`` (the on-disk ``ExperienceDB`` or :class:`MemoryExperiences`).
 """
 
 from __future__ import annotations

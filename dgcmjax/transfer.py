@@ -19,8 +19,8 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    corresponding ROI point sets, in metres, after the rotation.
 4. ICP (Open3D, point-to-point) of e's ROI points onto i's object points, from that start. On a
    rim or a cylinder the ROI slides freely about the symmetry axis and ICP then turns the grasp
-   (measured with that model: accuracy 0.94 with, 1.0 without), so by default only the position ICP finds is
-   kept (``icp_mode='translation'``; ``'full'`` is the paper's).
+   (measured with that model: accuracy 0.94 with, 1.0 without), so by default only the position
+   ICP finds is kept (``icp_mode='translation'``; ``'full'`` is the paper's).
 5. Stand-off: the grasp moves along its approach so that the first input surface inside its
    closing footprint lies as far from the origin as e's did (e's finger depth is kept).
 6. Score ``exp(-||f_i - f_e||)``; width: e's, widened until both fingers land in free space
@@ -106,8 +106,13 @@ def opening_width(
     pinch of a ring's wall opens around the wall only (the fingers fit into the hole) rather than
     spanning the ring, and a solid body's opening covers its whole extent plus ``margin``.
     Returns metres (possibly above the gripper's opening: the caller rejects).
+
+    Raises:
+        ValueError: ``margin`` is not positive (the opening would stop growing on a point).
     """
-    x = np.sort(np.abs(local[:, 0]))
+    if margin <= 0:
+        raise ValueError(f"margin must be positive (metres), got {margin}")
+    x = np.abs(local[:, 0])
     half = min_width / 2
     while True:
         blocking = x[(x >= half) & (x <= half + region.finger)]

@@ -188,6 +188,8 @@ def test_opening_width_lets_the_fingers_into_free_space():
     assert opening_width(near, 0.02, margin) == pytest.approx(2 * (0.016 + margin / 2))
     # Nothing between the fingers: the experience's opening.
     assert opening_width(np.zeros((0, 3)), 0.05, margin) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="margin must be positive"):
+        opening_width(wall, 0.0, 0.0)
 
 
 def test_roi_is_the_surface_between_the_fingers():
