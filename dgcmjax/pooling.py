@@ -5,8 +5,8 @@ XLA's gradient of ``nnx.max_pool`` on CPU (a reduce-window carrying index arrays
 strided windows (:func:`dgcmjax.same_layers.max_pool_3x3_s2`) builds a chain of selects that
 XLA fused with the stem's batch-norm backward into a 22 ms loop. Here the forward pass keeps the
 index (int8, 0-8) of each output's first maximal window, and the backward pass routes each
-output's cotangent to that one input: nine masked, stride-dilated pads summed (about 3 ms at the
-stem's (100, 32, 32, 16), against 11 ms for the select chain, in isolation). Ties go to the first
+output's cotangent to that one input, through the transpose of the nine window slices (about 3 ms
+at the stem's (100, 32, 32, 16), against 11 ms for the select chain, in isolation). Ties go to the first
 window in row-major order, as in ``nnx.max_pool``'s ``select_and_scatter``.
 """
 
@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import Array, lax
+from jax import Array
 
-from dgcmjax.same_layers import pool_windows, same_padding
+from dgcmjax.same_layers import pool_windows
 
 
 def _forward(x: Array) -> tuple[Array, Array]:
@@ -45,24 +45,11 @@ def _max_pool_fwd(x: Array) -> tuple[Array, tuple[Array, Array]]:
 
 def _max_pool_bwd(residuals: tuple[Array, Array], g: Array) -> tuple[Array]:
     index, like = residuals  # ``like``: an empty array carrying x's (H, W, C) and dtype
-    H, W = like.shape[1:3]
-    rows, cols = same_padding(H, 3, 2), same_padding(W, 3, 2)
-    Hp, Wp = H + sum(rows), W + sum(cols)
-    Ho, Wo = g.shape[1:3]
-    zero = jnp.zeros((), g.dtype)
-    total = jnp.zeros((g.shape[0], Hp, Wp, g.shape[3]), g.dtype)
-    for a in range(3):
-        for c in range(3):
-            routed = jnp.where(index == 3 * a + c, g, zero)
-            # output (i, j) came from padded (a + 2 i, c + 2 j): pad with one zero between pixels
-            spread = (
-                (0, 0, 0),
-                (a, Hp - a - 2 * Ho + 1, 1),
-                (c, Wp - c - 2 * Wo + 1, 1),
-                (0, 0, 0),
-            )
-            total = total + lax.pad(routed, zero, spread)
-    return (total[:, rows[0] : rows[0] + H, cols[0] : cols[0] + W],)
+    zero = jnp.zeros((g.shape[0],) + like.shape[1:], g.dtype)
+    # the windows are a pad and nine strided slices: their transpose spreads each window's
+    # cotangent back onto the pixels it was read from
+    _, spread = jax.vjp(lambda x: pool_windows(x, jnp), zero)
+    return spread([jnp.where(index == k, g, 0.0) for k in range(9)])
 
 
 max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)

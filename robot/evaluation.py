@@ -468,8 +468,8 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         scene = Scene(obj)
         successes: list[bool] = []
         progress = tqdm(desc=obj.object_id, unit="try", total=config.incremental_attempts)
-        while len(successes) < attempts_needed(successes, config.incremental_attempts):
-            progress.total = attempts_needed(successes, config.incremental_attempts)
+        while len(successes) < (needed := attempts_needed(successes, config.incremental_attempts)):
+            progress.total = needed
             attempt = len(successes)
             trial_id = f"{obj.object_id}/{attempt}"
             if trial_id in log.records:
