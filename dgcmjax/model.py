@@ -25,31 +25,13 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
+from dgcmjax.conv_layers import Conv, SubpixelConvTranspose
 from dgcmjax.model_config import ModelConfig
 from dgcmjax.pooling import max_pool_3x3_s2
-from dgcmjax.same_layers import transpose_same_pad_before
 
 Array = jax.Array
-
-
-class Conv(nnx.Conv):
-    """``nnx.Conv`` (SAME, square) whose 1x1 kernels run as matrix products.
-
-    XLA's CPU convolution and its gradients are about 3x slower than ``dot`` for a 1x1 kernel
-    (ResNet's 16 -> 64 channels at 16x16: 9.0 against 2.8 ms forward and backward). A SAME 1x1
-    convolution of stride s reads input pixel ``s * o`` for output pixel o (it pads nothing).
-    Parameters and their names are those of ``nnx.Conv``.
-    """
-
-    def __call__(self, x: Array) -> Array:
-        if self.kernel_size != (1, 1):
-            return super().__call__(x)
-        s = self.strides if isinstance(self.strides, int) else self.strides[0]
-        y = x[:, ::s, ::s] @ self.kernel[0, 0]
-        return y + self.bias[...] if self.bias is not None else y
 
 
 def conv(
@@ -64,87 +46,6 @@ def conv(
 ) -> Conv:
     """A SAME-padded square convolution (one place to change how every convolution is made)."""
     return Conv(cin, cout, (kernel, kernel), strides=strides, use_bias=use_bias, rngs=rngs)
-
-
-def subpixel_taps(kernel: int, stride: int) -> tuple[np.ndarray, int]:
-    """Which kernel tap serves each output phase and input offset of a SAME transposed conv.
-
-    Output pixel ``o = stride * p + r`` of ``lax.conv_transpose(x, w, (stride,), "SAME")`` is
-    ``sum_d x[p + d] * w[taps[r, d - lo]]`` over input offsets ``d`` in ``[lo, lo + D)``, where
-    tap index ``kernel`` stands for a zero tap. Returns ``(taps (stride, D) int, lo)``.
-    """
-    pad = transpose_same_pad_before(kernel, stride)
-    pairs = [
-        (r, (r + t - pad) // stride, t)
-        for r in range(stride)
-        for t in range(kernel)
-        if (r + t - pad) % stride == 0
-    ]
-    lo = min(d for _, d, _ in pairs)
-    hi = max(d for _, d, _ in pairs)
-    taps = np.full((stride, hi - lo + 1), kernel)
-    for r, d, t in pairs:
-        taps[r, d - lo] = t
-    return taps, lo
-
-
-def stride1_conv(x: Array, kernel: Array, pad: tuple[int, int]) -> Array:
-    """Stride-1 correlation of x (B, H, W, Cin) with kernel (D, D, Cin, Cout), padding ``pad``
-    (before, after) on both axes -> (B, H + sum(pad) - D + 1, ..., Cout).
-
-    Inputs smaller than the kernel go through one matrix product of their shifted windows: XLA's
-    CPU convolution takes a slow path there (a 2x2 input with a 3x3 kernel, 576 -> 256 channels:
-    73 ms forward against 2 ms as a matmul).
-    """
-    D = kernel.shape[0]
-    if min(x.shape[1:3]) >= D:
-        return jax.lax.conv_general_dilated(
-            x, kernel, (1, 1), (pad, pad), dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-    xp = jnp.pad(x, ((0, 0), pad, pad, (0, 0)))
-    H, W = xp.shape[1] - D + 1, xp.shape[2] - D + 1
-    windows = jnp.concatenate(
-        [xp[:, i : i + H, j : j + W] for i in range(D) for j in range(D)], axis=-1
-    )
-    return windows @ kernel.reshape(-1, kernel.shape[-1])
-
-
-class SubpixelConvTranspose(nnx.ConvTranspose):
-    """``nnx.ConvTranspose`` (square kernel and stride, SAME padding), computed densely.
-
-    The stride-dilated input of a transposed convolution is mostly zeros: XLA multiplies them all
-    and, on CPU, its gradients of that convolution are slow (4-10 GFLOP/s here against 50-80 for a
-    stride-1 3x3 convolution). The same function is a stride-1 convolution of the undilated input
-    with one sub-kernel per output phase (``stride**2 * Cout`` outputs, taps from
-    :func:`subpixel_taps`), followed by depth-to-space. Parameters, their initialisation and names
-    are those of ``nnx.ConvTranspose``, so checkpoints and exported models are unchanged.
-    """
-
-    def __init__(
-        self, in_features: int, out_features: int, kernel: int, stride: int, *, rngs: nnx.Rngs
-    ) -> None:
-        super().__init__(in_features, out_features, (kernel, kernel), strides=stride, rngs=rngs)
-        taps, self.tap_lo = subpixel_taps(kernel, stride)
-        self.taps = tuple(map(tuple, taps.tolist()))  # static: not part of the model's state
-        self.stride = stride
-
-    def __call__(self, x: Array) -> Array:
-        """(B, H, W, Cin) -> (B, sH, sW, Cout)."""
-        s, taps, lo = self.stride, np.array(self.taps), self.tap_lo
-        w = self.kernel[...]
-        w = jnp.pad(w, ((0, 1), (0, 1), (0, 0), (0, 0)))  # index k: the zero tap
-        cin, cout = w.shape[2:]
-        sub = w[taps[:, :, None, None], taps[None, None, :, :]]  # (ry, dy, rx, dx, Cin, Cout)
-        sub = sub.transpose(1, 3, 4, 0, 2, 5).reshape(taps.shape[1], taps.shape[1], cin, -1)
-        pad = (-lo, taps.shape[1] - 1 + lo)
-        y = stride1_conv(x, sub, pad)
-        B, H, W, _ = y.shape
-        y = (
-            y.reshape(B, H, W, s, s, cout)
-            .transpose(0, 1, 3, 2, 4, 5)
-            .reshape(B, s * H, s * W, cout)
-        )
-        return y + self.bias[...] if self.bias is not None else y
 
 
 def leaky(x: Array, slope: float) -> Array:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from dgcmjax import pooling
-from dgcmjax.model import Conv, DGCMNet, ModelConfig, SubpixelConvTranspose
+from dgcmjax import conv_layers, pooling
+from dgcmjax.conv_layers import Conv, SubpixelConvTranspose
+from dgcmjax.model import DGCMNet, ModelConfig
 from dgcmjax.same_layers import max_pool_3x3_s2
 
 
@@ -52,7 +53,14 @@ def _values_and_grads(layer, x):
 
 @pytest.mark.parametrize(
     ("kernel", "stride", "size"),
-    [(5, 2, (4, 4)), (5, 2, (2, 3)), (4, 2, (3, 5)), (3, 2, (1, 1)), (5, 3, (3, 2))],
+    [
+        (5, 2, (4, 4)),
+        (5, 2, (2, 3)),
+        (4, 2, (3, 5)),
+        (3, 2, (1, 1)),
+        (5, 3, (3, 2)),
+        (2, 2, (3, 3)),
+    ],
 )
 def test_subpixel_transpose_conv_equals_flax(kernel, stride, size):
     """The dense sub-pixel form is nnx.ConvTranspose (lax.conv_transpose, SAME): values and
@@ -103,3 +111,22 @@ def test_max_pool_equals_flax_in_jax_and_numpy(size, ties):
     # select_and_scatter), ties included; an input shared by windows sums theirs (in another
     # order: float rounding).
     np.testing.assert_allclose(grads[0], grads[1], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("kernel", "stride", "size"), [(3, 2, (4, 4)), (3, 2, (7, 5)), (2, 2, (2, 2)), (5, 1, (3, 4))]
+)
+def test_small_output_conv_equals_flax(kernel, stride, size):
+    """Outputs of at most PATCH_MATMUL_MAX_PIXELS pixels go through one matrix product of the
+    patches (SAME padding, odd and even sizes): values and gradients as nnx.Conv."""
+    assert -(-size[0] // stride) * -(-size[1] // stride) <= conv_layers.PATCH_MATMUL_MAX_PIXELS
+    ours = Conv(6, 5, (kernel, kernel), strides=stride, rngs=nnx.Rngs(0))
+    flax = nnx.Conv(6, 5, (kernel, kernel), strides=stride, rngs=nnx.Rngs(0))
+    ours.bias[...] = flax.bias[...] = jax.random.normal(jax.random.key(1), (5,))
+    x = jax.random.normal(jax.random.key(2), (2, *size, 6))
+    y_ours, g_ours = _values_and_grads(ours, x)
+    y_flax, g_flax = _values_and_grads(flax, x)
+    assert y_ours.shape == y_flax.shape
+    assert jnp.abs(y_ours - y_flax).max() < 1e-5
+    for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_flax), strict=True):
+        assert jnp.abs(a - b).max() < 1e-5
