@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from dgcmjax.batch_norm import BatchNorm
 from dgcmjax.conv_layers import Conv, SubpixelConvTranspose
 from dgcmjax.model_config import ModelConfig
 from dgcmjax.pooling import max_pool_3x3_s2
@@ -65,19 +66,18 @@ class Bottleneck(nnx.Module):
     ) -> None:
         cout = 4 * mid
         self.conv1 = conv(cfg, cin, mid, 1, use_bias=False, rngs=rngs)
-        self.bn1 = nnx.BatchNorm(mid, rngs=rngs)
+        self.bn1 = BatchNorm(mid, relu=True, rngs=rngs)
         self.conv2 = conv(cfg, mid, mid, 3, stride, use_bias=False, rngs=rngs)
-        self.bn2 = nnx.BatchNorm(mid, rngs=rngs)
+        self.bn2 = BatchNorm(mid, relu=True, rngs=rngs)
         self.conv3 = conv(cfg, mid, cout, 1, use_bias=False, rngs=rngs)
-        self.bn3 = nnx.BatchNorm(cout, scale_init=nnx.initializers.zeros, rngs=rngs)
+        self.bn3 = BatchNorm(cout, scale_init=nnx.initializers.zeros, rngs=rngs)
         self.project = nnx.data(None)
         if stride != 1 or cin != cout:
             self.project = conv(cfg, cin, cout, 1, stride, use_bias=False, rngs=rngs)
-            self.bn_project = nnx.BatchNorm(cout, rngs=rngs)
+            self.bn_project = BatchNorm(cout, rngs=rngs)
 
     def __call__(self, x: Array) -> Array:
-        y = jax.nn.relu(self.bn1(self.conv1(x)))
-        y = jax.nn.relu(self.bn2(self.conv2(y)))
+        y = self.bn2(self.conv2(self.bn1(self.conv1(x))))
         y = self.bn3(self.conv3(y))
         shortcut = x if self.project is None else self.bn_project(self.project(x))
         return jax.nn.relu(y + shortcut)
@@ -90,7 +90,7 @@ class GeometryEncoder(nnx.Module):
         c = cfg.channels
         self.cfg = cfg
         self.stem = conv(cfg, 3, c(64), 7, 2, use_bias=False, rngs=rngs)
-        self.stem_bn = nnx.BatchNorm(c(64), rngs=rngs)
+        self.stem_bn = BatchNorm(c(64), relu=True, rngs=rngs)
         stages = []
         cin = c(64)
         for stage, (mid, blocks) in enumerate(zip((c(64), c(128)), cfg.resnet_blocks, strict=True)):
@@ -116,7 +116,7 @@ class GeometryEncoder(nnx.Module):
 
     def __call__(self, x: Array) -> tuple[Array, list[Array]]:
         slope = self.cfg.leaky_slope
-        x = jax.nn.relu(self.stem_bn(self.stem(x)))
+        x = self.stem_bn(self.stem(x))
         skips = [x]  # S/2
         x = max_pool_3x3_s2(x)
         for i, block in enumerate(self.blocks):
