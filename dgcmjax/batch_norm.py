@@ -22,6 +22,7 @@ whose training-mode call goes through :func:`normalize`; ``relu=True`` fuses the
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -47,7 +48,9 @@ def normalize(
     return _forward(x, scale, bias, epsilon, relu)[0]
 
 
-def _forward(x, scale, bias, epsilon, relu):
+def _forward(
+    x: Array, scale: Array, bias: Array, epsilon: float, relu: bool
+) -> tuple[tuple[Array, Array, Array], tuple[Array, ...]]:
     mean, var = _stats(x)
     rstd = jax.lax.rsqrt(var + epsilon)
     y = (x - mean) * (rstd * scale) + bias
@@ -55,7 +58,12 @@ def _forward(x, scale, bias, epsilon, relu):
     return (z, mean, var), (x, mean, rstd, scale, bias)
 
 
-def _backward(epsilon, relu, residuals, cotangents):
+def _backward(
+    epsilon: float,
+    relu: bool,
+    residuals: tuple[Array, ...],
+    cotangents: tuple[Array, Array, Array],
+) -> tuple[Array, Array, Array]:
     x, mean, rstd, scale, bias = residuals
     dz, dmean, dvar = cotangents
     axes = tuple(range(x.ndim - 1))
@@ -77,7 +85,7 @@ class BatchNorm(nnx.BatchNorm):
     (``relu``: the ReLU after it fused in). Evaluation (running averages) is ``nnx.BatchNorm``'s,
     followed by the ReLU."""
 
-    def __init__(self, num_features: int, *, relu: bool = False, **kwargs) -> None:
+    def __init__(self, num_features: int, *, relu: bool = False, **kwargs: Any) -> None:
         super().__init__(num_features, **kwargs)
         self.relu = relu
 

@@ -35,8 +35,8 @@ class Conv(nnx.Conv):
     XLA's CPU convolution and its gradients are about 3x slower than ``dot`` for a 1x1 kernel
     (ResNet's 16 -> 64 channels at 16x16: 9.0 against 2.8 ms forward and backward). A SAME 1x1
     convolution of stride s reads input pixel ``s * o`` for output pixel o (it pads nothing).
-    On maps of a few pixels XLA's convolution gradients take a slow path (the head's 3x3 stride-2
-    256 -> 128 at 4 x 4 -> 2 x 2, batch 100: 31 ms for one gradient), and its weight gradients
+    On maps of a few pixels XLA's convolution gradients take a slow path (one of the geometry
+    head's, on its 4 x 4 maps at width 0.5 and batch 100, took 31 ms), and its weight gradients
     transpose their input to put the batch last; there :func:`patch_conv` (at most
     :data:`PATCH_MATMUL_MAX_PIXELS` output pixels) is one matrix product of a small patch array.
     Parameters and their names are those of ``nnx.Conv``.
@@ -66,11 +66,11 @@ def pointwise(x: Array, kernel: Array) -> Array:
     return x @ kernel
 
 
-def _pointwise_forward(x, kernel):
+def _pointwise_forward(x: Array, kernel: Array) -> tuple[Array, tuple[Array, Array]]:
     return x @ kernel, (x, kernel)
 
 
-def _pointwise_backward(residuals, g):
+def _pointwise_backward(residuals: tuple[Array, Array], g: Array) -> tuple[Array, Array]:
     x, kernel = residuals
     cin, cout = kernel.shape
     return g @ kernel.T, (g.reshape(-1, cout).T @ x.reshape(-1, cin)).T
@@ -166,13 +166,13 @@ def subpixel_kernel(kernel: Array, taps: Taps) -> Array:
     )
 
 
-def _subpixel_kernel_forward(kernel, taps):
+def _subpixel_kernel_forward(kernel: Array, taps: Taps) -> tuple[Array, tuple[int, ...]]:
     return subpixel_kernel(kernel, taps), kernel.shape
 
 
-def _subpixel_kernel_backward(taps, shape, cotangent):
+def _subpixel_kernel_backward(taps: Taps, shape: tuple[int, ...], cotangent: Array) -> tuple[Array]:
     cout = shape[-1]
-    source = {}
+    source: dict[tuple[int, int], Array] = {}
     for dy, row in enumerate(_subpixel_blocks(taps, shape[0])):
         for dx, phases in enumerate(row):
             for b, t in enumerate(phases):
