@@ -68,12 +68,13 @@ def _backward(
     dz, dmean, dvar = cotangents
     axes = tuple(range(x.ndim - 1))
     n = x.size // x.shape[-1]
-    xhat = (x - mean) * rstd
+    centered = x - mean
+    xhat = centered * rstd
     g = jnp.where(xhat * scale + bias > 0, dz, 0.0) if relu else dz
     dbias = jnp.sum(g, axes)
     dscale = jnp.sum(g * xhat, axes)
     dx = (scale * rstd) * (g - (dbias + xhat * dscale) / n)
-    dx = dx + (dmean + 2.0 * dvar * (x - mean)) / n
+    dx = dx + (dmean + 2.0 * dvar * centered) / n
     return dx, dscale, dbias
 
 
