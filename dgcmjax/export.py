@@ -1,11 +1,16 @@
 """Export a trained run's weights and network config into one ``.npz`` (no JAX needed to read).
 
-    python -m dgcmjax.export --workdir runs/small --out model.npz [--step N]
+    python -m dgcmjax.export --workdir runs/small --out model.npz [--step N] [--kernels float16]
 
 Layout: ``format`` (int), ``model_config`` (JSON text of dgcmjax.model_config.ModelConfig), ``step``,
 and one array per variable named ``params/<module path>`` or ``batch_stats/<module path>``
 (``/``-joined attribute names, e.g. ``params/geometry/stem/kernel``; convolution kernels are
 HWIO, dense kernels (in, out)). The numpy inference path reads exactly this.
+
+Kernels (every parameter of two or more dimensions) are float32, or float16 with
+``--kernels float16``, which halves the file for a change in the outputs of about 1e-3 of
+their scale; biases, batch-norm scales and statistics stay float32. Readers cast every array to
+float32 (the numpy path) or to the network's own dtype (:func:`restore_arrays`).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from dgcmjax import training
 from dgcmjax.model_config import ModelConfig
 
 FORMAT = 1
+KERNEL_DTYPES = ("float32", "float16")
 
 
 def array_name(prefix: str, path) -> str:
@@ -48,16 +54,26 @@ def restore_arrays(tree, arrays: dict[str, np.ndarray], prefix: str) -> None:
         if name not in arrays or arrays[name].shape != leaf.shape:
             found = arrays[name].shape if name in arrays else "nothing"
             raise ValueError(f"{name}: the network needs {leaf.shape}, the file has {found}")
-        leaves.append(jax.numpy.asarray(arrays[name]))
+        leaves.append(jax.numpy.asarray(arrays[name], dtype=leaf.dtype))
     nnx.replace_by_pure_dict(tree, jax.tree_util.tree_unflatten(treedef, leaves))
 
 
-def export_state(state: dict, model_config: ModelConfig, step: int) -> bytes:
+def store_kernels(params: dict[str, np.ndarray], dtype: str) -> dict[str, np.ndarray]:
+    """``params`` with every array of two or more dimensions (the kernels) cast to ``dtype``."""
+    if dtype not in KERNEL_DTYPES:
+        raise ValueError(f"kernel dtype {dtype!r}: choose one of {KERNEL_DTYPES}")
+    return {name: a.astype(dtype) if a.ndim >= 2 else a for name, a in params.items()}
+
+
+def export_state(
+    state: dict, model_config: ModelConfig, step: int, kernels: str = "float32"
+) -> bytes:
+    """The ``.npz`` bytes of a training state (``params``, ``batch_stats``), kernels in ``kernels``."""
     arrays = {
         "format": np.array(FORMAT),
         "model_config": np.array(model_config.to_json()),
         "step": np.array(step),
-        **flatten(state["params"], "params"),
+        **store_kernels(flatten(state["params"], "params"), kernels),
         **flatten(state["batch_stats"], "batch_stats"),
     }
     buf = io.BytesIO()
@@ -65,8 +81,11 @@ def export_state(state: dict, model_config: ModelConfig, step: int) -> bytes:
     return buf.getvalue()
 
 
-def export(workdir: str | Path, out: str | Path, step: int | None = None) -> Path:
-    """Write ``out`` from the run in ``workdir`` (its latest checkpoint unless ``step``)."""
+def export(
+    workdir: str | Path, out: str | Path, step: int | None = None, kernels: str = "float32"
+) -> Path:
+    """Write ``out`` from the run in ``workdir`` (its latest checkpoint unless ``step``), the
+    kernels stored as ``kernels`` ("float32" or "float16")."""
     from render.manifest import atomic_write_bytes
 
     workdir = Path(workdir).resolve()
@@ -83,7 +102,7 @@ def export(workdir: str | Path, out: str | Path, step: int | None = None) -> Pat
             raise SystemExit(f"{workdir} has no checkpoint yet")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
         state = manager.restore(step, args=ocp.args.StandardRestore(abstract))
-    data = export_state(state, training.model_config(config), int(step))
+    data = export_state(state, training.model_config(config), int(step), kernels)
     atomic_write_bytes(Path(out), data)
     return Path(out)
 
@@ -97,8 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", required=True)
     parser.add_argument("--out", required=True)
     parser.add_argument("--step", type=int, default=None)
+    parser.add_argument(
+        "--kernels",
+        choices=KERNEL_DTYPES,
+        default="float32",
+        help="dtype of the stored kernels (float16: half the file; the bundled model's)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    path = export(args.workdir, args.out, args.step)
+    path = export(args.workdir, args.out, args.step, args.kernels)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
 

@@ -20,7 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 TOLERANCE = 1e-4  # max abs, float32 with a different summation order
 
 
-def random_model_file(tmp_path: Path, cfg: ModelConfig, seed: int = 0) -> Path:
+def random_model_file(
+    tmp_path: Path, cfg: ModelConfig, seed: int = 0, kernels: str = "float32"
+) -> Path:
     """Export a randomly initialised network, with non-trivial batch-norm statistics."""
     model = DGCMNet(cfg, rngs=nnx.Rngs(seed))
     _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
@@ -36,8 +38,9 @@ def random_model_file(tmp_path: Path, cfg: ModelConfig, seed: int = 0) -> Path:
             rng.uniform(0.5, 2.0, shape) if parts[-1] == "var" else rng.normal(0, 0.3, shape)
         ).astype(np.float32)
     nnx.replace_by_pure_dict(stats, pure)
-    path = tmp_path / "model.npz"
-    path.write_bytes(export.export_state({"params": params, "batch_stats": stats}, cfg, 7))
+    path = tmp_path / f"model-{kernels}.npz"
+    state = {"params": params, "batch_stats": stats}
+    path.write_bytes(export.export_state(state, cfg, 7, kernels))
     return path
 
 
@@ -104,6 +107,31 @@ def rendered_crops(size: int, count: int = 4) -> tuple[np.ndarray, np.ndarray]:
         vdnoc.append(crop.vdnoc)
     renderer.close()
     return np.stack(normals), np.stack(vdnoc).astype(np.float32)
+
+
+def test_float16_kernels_halve_the_file_and_move_outputs_by_their_rounding(tmp_path):
+    cfg = ModelConfig(crop_size=64, width=0.125, resnet_blocks=(2, 1))
+    full = random_model_file(tmp_path, cfg)
+    half = random_model_file(tmp_path, cfg, kernels="float16")
+    with np.load(half) as z:
+        for name in z.files:
+            expected = np.float16 if name.startswith("params/") and z[name].ndim >= 2 else None
+            assert (z[name].dtype == np.float16) == (expected is not None), name
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    normals, vdnoc = rendered_crops(64)
+    # Both backends read the same rounded kernels, so they agree as closely as on float32 files.
+    assert_backends_agree(half, normals, vdnoc)
+    exact, rounded = load_model(full), load_model(half)
+    f, skips = exact.encode_geometry(normals)
+    c, v_skips = exact.encode_vdnoc(vdnoc)
+    f_h, skips_h = rounded.encode_geometry(normals)
+    c_h, v_skips_h = rounded.encode_vdnoc(vdnoc)
+    v = exact.decode(f, f[::-1], c, skips, v_skips)
+    v_h = rounded.decode(f_h, f_h[::-1], c_h, skips_h, v_skips_h)
+    # float16 keeps 11 significant bits (relative rounding 2^-11 = 4.9e-4 a weight).
+    for a, b in [(f, f_h), (c, c_h), (v, v_h)]:
+        relative = np.linalg.norm(b - a) / np.linalg.norm(a)
+        assert 1e-5 < relative < 1e-2
 
 
 def test_numpy_matches_flax_for_the_bundled_model_on_rendered_views():
