@@ -1,7 +1,10 @@
-"""A DGCM-Net that trains to useful quality on a 2-core CPU in about 40 minutes.
+"""A DGCM-Net that trains to useful quality on a 2-core CPU in about 75 minutes.
 
-64 px crops, quarter width, ResNet stages of 2 + 2 bottlenecks; the paper's batch of 25 + 25
-pairs, 8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
+64 px crops, half width, ResNet stages of 2 + 2 bottlenecks; the paper's batch of 25 + 25 pairs,
+8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
+Exported with float16 kernels (``dgcmjax.export --kernels float16``) it is the bundled model.
+Quarter width (``--config.model.width=0.25``) trains in half the time to slightly worse held-out
+metrics, but at half the fraction of this CPU's matmul speed (README, "Training throughput").
 """
 
 import ml_collections
@@ -15,7 +18,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.data.overrides = ()
     c.data.dir = "data/small"
     c.model.crop_size = 64
-    c.model.width = 0.25
+    c.model.width = 0.5
     c.model.resnet_blocks = (2, 2)
     c.model.descriptor_dim = 256
     c.model.decoder_features = (256, 128, 64, 64, 32)
