@@ -1,6 +1,6 @@
 """Training throughput, measured (a benchmark, not a test).
 
-    python -m dgcmjax.bench --config configs/train/small.py --json bench.json [--steps 10]
+    python -m dgcmjax.bench --config configs/train/small.py --json bench.json [--steps 10] [--rounds 3]
 
 Prints and writes ``pairs_per_s`` (jitted train steps, after compilation, with
 :mod:`dgcmjax.xla_cpu`'s ``xla_options``; ``pairs_per_s_xla_defaults``: the same steps compiled
@@ -9,6 +9,12 @@ with XLA's defaults, in the same run), ``step_flops`` (XLA's cost analysis of on
 ``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair pipeline alone, one
 thread, after a first batch that opens the shards) and ``devices``. The config's dataset is
 generated first if absent.
+
+A shared machine's speed drifts within a run, so the tuned steps and the matmul are timed in
+``rounds`` alternating rounds (``steps`` steps, then the matmul): each round's fraction compares
+the two at the same moment. The figures are the medians over rounds (``pairs_per_s``,
+``matmul_gflops``, ``achieved_gflops``, and ``roofline_fraction``, the median of the rounds'
+fractions); ``rounds`` lists every round's own.
 """
 
 from __future__ import annotations
@@ -40,26 +46,31 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
 
-def step_seconds(
-    config, mesh: jax.sharding.Mesh, device_batches: list, cpu_tuned: bool
-) -> tuple[float, float]:
-    """(seconds a step, XLA's FLOP count of a step) of the train step over ``device_batches``
-    (the first one warms up), compiled with or without :mod:`dgcmjax.xla_cpu`'s options."""
-    graphdef, _, state, optimizer = training.build(config)
-    step = training.make_step(graphdef, optimizer, mesh, cpu_tuned=cpu_tuned)
-    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-    cost = step.lower(state, device_batches[0]).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
-    state, metrics = step(state, device_batches[0])  # warm
-    jax.block_until_ready(metrics)
-    t = time.perf_counter()
-    for b in device_batches[1:]:
-        state, metrics = step(state, b)
-    jax.block_until_ready(metrics)
-    return (time.perf_counter() - t) / (len(device_batches) - 1), float(cost["flops"])
+class TimedStep:
+    """The train step of ``config``, compiled with or without :mod:`dgcmjax.xla_cpu`'s options,
+    with its state, warmed up on ``device_batches[0]``; :meth:`seconds` times the others."""
+
+    def __init__(self, config, mesh: jax.sharding.Mesh, device_batches: list, cpu_tuned: bool):
+        graphdef, _, state, optimizer = training.build(config)
+        self.step = training.make_step(graphdef, optimizer, mesh, cpu_tuned=cpu_tuned)
+        replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+        self.state = jax.device_put(state, replicated)
+        self.batches = device_batches
+        cost = self.step.lower(self.state, device_batches[0]).compile().cost_analysis()
+        self.flops = float((cost[0] if isinstance(cost, list | tuple) else cost)["flops"])
+        self.state, metrics = self.step(self.state, device_batches[0])
+        jax.block_until_ready(metrics)
+
+    def seconds(self) -> float:
+        """Mean seconds a step over ``device_batches[1:]`` (the state carries on)."""
+        t = time.perf_counter()
+        for b in self.batches[1:]:
+            self.state, metrics = self.step(self.state, b)
+        jax.block_until_ready(metrics)
+        return (time.perf_counter() - t) / (len(self.batches) - 1)
 
 
-def run(config, steps: int, workdir: Path) -> dict:
+def run(config, steps: int, workdir: Path, rounds: int = 3) -> dict:
     ds = ensure_dataset(config, workdir)
     train_objects, _ = split_objects(ds, config.holdout_per_class)
     sampler = PairSampler(
@@ -77,10 +88,22 @@ def run(config, steps: int, workdir: Path) -> dict:
     loader = pairs * steps / (time.perf_counter() - t)
     mesh = training.device_mesh()
     device_batches = [training.shard_batch(b.arrays(), mesh) for b in batches]
-    seconds, flops = step_seconds(config, mesh, device_batches, cpu_tuned=True)
-    default_seconds, _ = step_seconds(config, mesh, device_batches, cpu_tuned=False)
-    achieved = flops / seconds / 1e9
-    peak = matmul_gflops()
+    default_seconds = TimedStep(config, mesh, device_batches, cpu_tuned=False).seconds()
+    tuned = TimedStep(config, mesh, device_batches, cpu_tuned=True)
+    timed = []
+    for _ in range(rounds):
+        seconds = tuned.seconds()
+        achieved = tuned.flops / seconds / 1e9
+        peak = matmul_gflops()
+        timed.append(
+            {
+                "pairs_per_s": pairs / seconds,
+                "achieved_gflops": achieved,
+                "matmul_gflops": peak,
+                "roofline_fraction": achieved / peak,
+            }
+        )
+    median = {key: float(np.median([r[key] for r in timed])) for key in timed[0]}
     return {
         "config": {
             "crop_size": config.model.crop_size,
@@ -90,29 +113,35 @@ def run(config, steps: int, workdir: Path) -> dict:
         },
         "devices": len(jax.devices()),
         "device_kind": jax.devices()[0].device_kind,
-        "pairs_per_s": pairs / seconds,
+        "pairs_per_s": median["pairs_per_s"],
         "xla_options": xla_cpu.compiler_options(),
         "pairs_per_s_xla_defaults": pairs / default_seconds,
-        "step_seconds": seconds,
-        "step_flops": flops,
-        "gflop_per_pair": flops / pairs / 1e9,
-        "achieved_gflops": achieved,
-        "matmul_gflops": peak,
-        "roofline_fraction": achieved / peak,
+        "step_seconds": pairs / median["pairs_per_s"],
+        "step_flops": tuned.flops,
+        "gflop_per_pair": tuned.flops / pairs / 1e9,
+        "achieved_gflops": median["achieved_gflops"],
+        "matmul_gflops": median["matmul_gflops"],
+        "roofline_fraction": median["roofline_fraction"],
+        "rounds": timed,
         "loader_pairs_per_s": loader,
-        "loader_vs_step": loader / (pairs / seconds),
+        "loader_vs_step": loader / median["pairs_per_s"],
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser, rest, overrides = config_command_line("python -m dgcmjax.bench", __doc__, argv)
     parser.add_argument("--json", default=None)
-    parser.add_argument("--steps", type=int, default=10, help="timed steps after compilation")
+    parser.add_argument("--steps", type=int, default=10, help="timed steps a round")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="alternating rounds of steps and matmul (median)"
+    )
     parser.add_argument("--workdir", default=None, help="where <workdir>/data lives (temp)")
     args = parser.parse_args(rest)
     config = load_config(args.config, overrides)
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="dgcm-bench-"))
-    report = run(config, args.steps, workdir)
+    if args.steps < 1 or args.rounds < 1:
+        parser.error("--steps and --rounds must be at least 1")
+    report = run(config, args.steps, workdir, args.rounds)
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:

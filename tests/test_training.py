@@ -83,6 +83,26 @@ def test_the_cpu_tuned_step_computes_what_xla_defaults_compute(smoke_data):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
 
 
+def test_bench_reports_the_issue_figures_as_medians_of_alternating_rounds(smoke_data, tmp_path):
+    from dgcmjax import bench
+
+    report = bench.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
+    pairs = report["config"]["pairs_per_batch"]
+    assert report["devices"] >= 1 and len(report["rounds"]) == 3
+    for r in report["rounds"]:
+        assert r["achieved_gflops"] == pytest.approx(
+            report["step_flops"] * r["pairs_per_s"] / pairs / 1e9
+        )
+        assert r["roofline_fraction"] == pytest.approx(r["achieved_gflops"] / r["matmul_gflops"])
+    for key in ("pairs_per_s", "achieved_gflops", "matmul_gflops", "roofline_fraction"):
+        assert report[key] == pytest.approx(np.median([r[key] for r in report["rounds"]]))
+    assert report["loader_vs_step"] == pytest.approx(
+        report["loader_pairs_per_s"] / report["pairs_per_s"]
+    )
+    assert report["gflop_per_pair"] == pytest.approx(report["step_flops"] / pairs / 1e9)
+    assert report["pairs_per_s_xla_defaults"] > 0 and report["matmul_gflops"] > 1
+
+
 def test_input_noise_is_gaussian_on_object_pixels_only(smoke_data):
     from dgcmjax.input_pipeline import AugmentConfig, PairSampler
     from render.dataset import open_dataset
