@@ -8,8 +8,9 @@ and one array per variable named ``params/<module path>`` or ``batch_stats/<modu
 HWIO, dense kernels (in, out)). The numpy inference path reads exactly this.
 
 Kernels (every parameter of two or more dimensions) are float32, or float16 with
-``--kernels float16``, which halves the file for a change in the outputs of about 1e-3 of
-their scale; biases, batch-norm scales and statistics stay float32. Readers cast every array to
+``--kernels float16``, which halves the file and moves the outputs by the rounding (the bundled
+model's descriptors, VD-NOC codes and decoded VD-NOC by 6e-5 to 4e-4 of their norm, on rendered
+views); biases, batch-norm scales and statistics stay float32. Readers cast every array to
 float32 (the numpy path) or to the network's own dtype (:func:`restore_arrays`).
 """
 
