@@ -35,13 +35,18 @@ from dgcmjax.input_pipeline import AugmentConfig, PairSampler
 from dgcmjax.trainer import ensure_dataset, split_objects
 
 
+@jax.jit
+def _square(x: jax.Array) -> jax.Array:
+    return x @ x
+
+
 def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """GFLOP/s of ``repeats`` float32 (n, n) @ (n, n) products (compiled once per process)."""
     a = jnp.ones((n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
+    _square(a).block_until_ready()
     t = time.perf_counter()
     for _ in range(repeats):
-        out = f(a)
+        out = _square(a)
     out.block_until_ready()
     return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
