@@ -8,7 +8,10 @@ with XLA's defaults, in the same run), ``step_flops`` (XLA's cost analysis of on
 ``achieved_gflops``, ``matmul_gflops`` (a 2048^3 float32 matmul in the same run),
 ``roofline_fraction`` (achieved / matmul), ``loader_pairs_per_s`` (the pair pipeline alone, one
 thread, after a first batch that opens the shards) and ``devices``. The config's dataset is
-generated first if absent.
+generated first if absent. ``allocator``: ``jemalloc`` or ``system``; run as a command, the
+bench re-executes itself under jemalloc when installed (:mod:`dgcmjax.allocator`;
+``DGCMJAX_ALLOCATOR=system`` for the system allocator's figures). ``peak_rss_gb``: the process's
+peak resident memory (GiB).
 
 A shared machine's speed drifts within a run, so the tuned steps and the matmul are timed in
 ``rounds`` alternating rounds (``steps`` steps, then the matmul): each round's fraction compares
@@ -20,6 +23,7 @@ fractions); ``rounds`` lists every round's own.
 from __future__ import annotations
 
 import json
+import resource
 import sys
 import tempfile
 import time
@@ -29,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dgcmjax import training, xla_cpu
+from dgcmjax import allocator, training, xla_cpu
 from dgcmjax.config import config_command_line, load_config
 from dgcmjax.input_pipeline import AugmentConfig, PairSampler
 from dgcmjax.trainer import ensure_dataset, split_objects
@@ -117,6 +121,7 @@ def run(config, steps: int, workdir: Path, rounds: int = 3) -> dict:
             "pairs_per_batch": pairs,
         },
         "devices": len(jax.devices()),
+        "allocator": allocator.loaded_allocator(),
         "device_kind": jax.devices()[0].device_kind,
         "pairs_per_s": median["pairs_per_s"],
         "xla_options": xla_cpu.compiler_options(),
@@ -130,6 +135,7 @@ def run(config, steps: int, workdir: Path, rounds: int = 3) -> dict:
         "rounds": timed,
         "loader_pairs_per_s": loader,
         "loader_vs_step": loader / median["pairs_per_s"],
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     }
 
 
@@ -155,5 +161,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    allocator.exec_with_jemalloc()
     np.set_printoptions(precision=3)
     raise SystemExit(main(sys.argv[1:]))

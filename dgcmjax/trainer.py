@@ -20,7 +20,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from dgcmjax import training
+from dgcmjax import allocator, training
 from dgcmjax.config import config_to_json, load_config
 from dgcmjax.input_pipeline import AugmentConfig, PairSampler, prefetch
 from dgcmjax.training import TrainingError
@@ -142,6 +142,7 @@ def train(
     )
     print(
         f"DGCM-Net {n_params / 1e6:.2f} M parameters, {init}, {mesh.devices.size} device(s), "
+        f"{allocator.loaded_allocator()} malloc, "
         f"{len(train_objects)} training / {len(held_objects)} held-out objects",
         flush=True,
     )

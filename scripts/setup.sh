@@ -6,8 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # System libraries the wheels need: open3d -> libusb-1.0-0; MuJoCo's off-screen EGL rendering ->
-# Mesa's EGL and GL drivers (llvmpipe renders on the CPU, no GPU needed).
-packages=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglx-mesa0)
+# Mesa's EGL and GL drivers (llvmpipe renders on the CPU, no GPU needed); training's allocator ->
+# libjemalloc2 (dgcmjax/allocator.py: XLA's buffers reused, not mapped anew every step).
+packages=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglx-mesa0 libjemalloc2)
 missing=()
 for p in "${packages[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
