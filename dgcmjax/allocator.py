@@ -21,6 +21,7 @@ from __future__ import annotations
 import ctypes.util
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 MALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
@@ -61,7 +62,7 @@ def find_jemalloc() -> str | None:
     return ctypes.util.find_library("jemalloc")
 
 
-def requested_allocator(environ: dict[str, str] | os._Environ = os.environ) -> str:
+def requested_allocator(environ: Mapping[str, str] = os.environ) -> str:
     """The allocator ``DGCMJAX_ALLOCATOR`` asks for (default ``jemalloc``)."""
     choice = environ.get(CHOICE_VARIABLE, "jemalloc").strip().lower() or "jemalloc"
     if choice not in ("jemalloc", "system"):
@@ -72,7 +73,7 @@ def requested_allocator(environ: dict[str, str] | os._Environ = os.environ) -> s
     return choice
 
 
-def jemalloc_environment(library: str, environ: dict[str, str] | os._Environ) -> dict[str, str]:
+def jemalloc_environment(library: str, environ: Mapping[str, str]) -> dict[str, str]:
     """``environ`` with ``library`` first in ``LD_PRELOAD`` and :data:`MALLOC_CONF` added (a
     ``MALLOC_CONF`` already set is kept: the user's options win)."""
     env = dict(environ)
@@ -86,9 +87,9 @@ def jemalloc_environment(library: str, environ: dict[str, str] | os._Environ) ->
 def exec_with_jemalloc() -> None:
     """Re-execute this command under jemalloc, or return when that is not wanted or possible.
 
-    Returns at once when jemalloc is already loaded, when ``DGCMJAX_ALLOCATOR=system``, when
-    ``LD_PRELOAD`` already names another allocator (the user's choice), or in the re-executed
-    process itself. When jemalloc is not installed it prints one line saying what that costs
+    Returns at once when jemalloc is already loaded, when ``DGCMJAX_ALLOCATOR=system``, off
+    Linux, when ``LD_PRELOAD`` already names another allocator (the user's choice), or in the
+    re-executed process itself. When jemalloc is not installed it prints one line saying what that costs
     and how to fix it, and returns. Otherwise it does not return: the process image is
     replaced (same PID, arguments, working directory and environment, plus ``LD_PRELOAD`` and
     ``MALLOC_CONF``). Call it before anything is printed or started: threads and open
@@ -99,7 +100,9 @@ def exec_with_jemalloc() -> None:
         requested = requested_allocator()
     except AllocatorError as err:
         raise SystemExit(f"error: {err}") from None
-    if requested == "system" or loaded_allocator() == "jemalloc":
+    if requested == "system" or not sys.platform.startswith("linux"):
+        return  # LD_PRELOAD is the Linux loader's
+    if loaded_allocator() == "jemalloc":
         return
     if os.environ.get(_EXECED_VARIABLE) or "malloc" in os.environ.get("LD_PRELOAD", ""):
         return

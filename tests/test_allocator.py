@@ -78,3 +78,20 @@ def test_an_unknown_allocator_choice_is_an_error_naming_it():
         allocator.requested_allocator({allocator.CHOICE_VARIABLE: "tcmalloc"})
     assert allocator.requested_allocator({}) == "jemalloc"
     assert allocator.requested_allocator({allocator.CHOICE_VARIABLE: " System "}) == "system"
+
+
+def test_without_jemalloc_the_command_goes_on_and_says_how_to_fix_it(monkeypatch, capsys):
+    def refuse_exec(*args):
+        raise AssertionError(f"re-executed without a library: {args}")
+
+    monkeypatch.setattr(os, "execve", refuse_exec)
+    monkeypatch.setattr(allocator, "find_jemalloc", lambda: None)
+    monkeypatch.setattr(allocator, "loaded_allocator", lambda: "system")
+    monkeypatch.delenv(allocator.CHOICE_VARIABLE, raising=False)
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    monkeypatch.delenv("DGCMJAX_ALLOCATOR_EXECED", raising=False)
+    allocator.exec_with_jemalloc()
+    assert "apt-get install libjemalloc2" in capsys.readouterr().err
+    monkeypatch.setenv(allocator.CHOICE_VARIABLE, "system")
+    allocator.exec_with_jemalloc()
+    assert capsys.readouterr().err == ""
