@@ -3,10 +3,10 @@
 XLA's CPU client takes each step's buffers from ``malloc`` and frees them when the step ends.
 glibc serves every block over 32 MB with a fresh ``mmap`` and hands it back with ``munmap``, so
 at the small config's half width a step maps 668 MB anew (a 393 MB temporary and five of 47 to
-57 MB) and faults in about 100,000 zeroed 4 KB pages, even inside the matmuls. jemalloc told to
-keep freed pages (``MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1``) serves the same pages
-again: no faults after the first step, and steps about 1.2x faster (README, "Training
-throughput"). The price is that the process keeps its peak memory until it exits.
+57 MB) and faults in about 100,000 zeroed 4 KB pages. jemalloc told to keep freed pages
+(``MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1``) serves the same pages again: no faults
+after the first step, and steps about 1.2x faster (README, "Training throughput"). The price is
+that the process keeps its peak memory until it exits.
 
 ``malloc`` is chosen when a process starts, so the commands that train (``train.py``,
 ``python -m dgcmjax.bench``) call :func:`exec_with_jemalloc` first: it re-executes the same
@@ -89,8 +89,8 @@ def exec_with_jemalloc() -> None:
 
     Returns at once when jemalloc is already loaded, when ``DGCMJAX_ALLOCATOR=system``, off
     Linux, when ``LD_PRELOAD`` already names another allocator (the user's choice), or in the
-    re-executed process itself. When jemalloc is not installed it prints one line saying what that costs
-    and how to fix it, and returns. Otherwise it does not return: the process image is
+    re-executed process itself. When jemalloc is not installed it prints one line saying what
+    that costs and how to fix it, and returns. Otherwise it does not return: the process image is
     replaced (same PID, arguments, working directory and environment, plus ``LD_PRELOAD`` and
     ``MALLOC_CONF``). Call it before anything is printed or started: threads and open
     resources do not survive. A ``DGCMJAX_ALLOCATOR`` that is neither ``jemalloc`` nor

@@ -36,6 +36,7 @@ print(json.dumps({"allocator": allocator.loaded_allocator(), "faults": faults[2:
 def run_faults_script(choice: str) -> dict:
     env = {**os.environ, allocator.CHOICE_VARIABLE: choice}
     env.pop("LD_PRELOAD", None)
+    env.pop("DGCMJAX_ALLOCATOR_EXECED", None)
     result = subprocess.run(
         [sys.executable, "-c", FAULTS_SCRIPT],
         cwd=REPO,
