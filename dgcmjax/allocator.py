@@ -13,7 +13,8 @@ that the process keeps its peak memory until it exits.
 command with jemalloc in ``LD_PRELOAD`` when the library is installed (``libjemalloc2`` on
 Debian and Ubuntu; ``scripts/setup.sh`` installs it), and otherwise says so and goes on with
 the system allocator. ``DGCMJAX_ALLOCATOR=system`` keeps the system allocator silently, for
-comparisons. This module imports nothing heavy: it runs before JAX is imported.
+comparisons. This module imports nothing heavy, so ``train.py`` calls it before importing JAX
+(the bench, imported with JAX, re-executes after that import).
 """
 
 from __future__ import annotations
