@@ -4,7 +4,8 @@
 8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
 Exported with float16 kernels (``dgcmjax.export --kernels float16``) it is the bundled model.
 Quarter width (``--config.model.width=0.25``) trains in half the time to slightly worse held-out
-metrics, using about 0.25 of this CPU's matmul speed against 0.46 (README, "Training throughput").
+metrics, using about 0.25 of this CPU's matmul speed against 0.38, both with the system allocator
+(0.46 under jemalloc, the default; README, "Training throughput").
 """
 
 import ml_collections
