@@ -73,8 +73,12 @@ def annotated_view(scene: Scene, seed: int, kind: str = "top") -> AnnotatedView:
 
 
 def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
-    """Add an annotated (or successful) view to an experience database with its duplicates."""
+    """Add an annotated (or successful) view to an experience database with its duplicates;
+    its ids, or none when the view as seen has fewer object pixels between the fingers than a
+    transfer needs (:data:`dgcmjax.experience.transfer.MIN_ROI_POINTS`, the bound
+    ``dgcmjax.remember`` refuses below): such a grasp could never be proposed."""
     from dgcmjax.experience.record import group_from_image
+    from dgcmjax.experience.transfer import MIN_ROI_POINTS
 
     obs = view.observation
     rows = group_from_image(
@@ -88,6 +92,8 @@ def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
         class_name=view.class_name,
         source=source,
     )
+    if int(rows[0].roi.sum()) < MIN_ROI_POINTS:
+        return []
     return db.add_group(rows)
 
 
