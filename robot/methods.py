@@ -14,13 +14,14 @@ Every method maps one observation (head-camera depth, intrinsics, the segmentati
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from dgcmjax.experience.clustering import fuse_scores
 from render.preprocess import surface_normals
 from robot.baselines import Candidate, antipodal_grasps, heightmap_grasps
+from robot.levelling import levelled
 from robot.segmentation import Segmentation
 
 METHODS = ("dgcm", "antipodal", "heightmap", "fused")
@@ -69,12 +70,24 @@ class DgcmMethod:
         self.last = None  # the last ProposalResult (raw proposals for fusion, drawing)
 
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
+        """The clusters' grasps, best first, each levelled to the table's normal when it is
+        near vertical (:func:`robot.levelling.levelled`: no tilt passes from a stored success to
+        the next transfer) and its opening refitted at the levelled pose."""
+        from dgcmjax.experience.proposer import refit_widths
+
         seg = observation.segmentation
         result = self.proposer.propose(observation.depth, seg.mask, observation.K)
         self.last = result
+        level = [
+            replace(c, T_cam_grasp=levelled(c.T_cam_grasp, seg.plane)) for c in result.clusters
+        ]
+        crop = result.crop
+        level = refit_widths(
+            level, result.proposals, crop.points[crop.mask], self.proposer.settings
+        )
         candidates = [
             Candidate(c.T_cam_grasp, c.width, c.score, kind="dgcm", support=len(c.members))
-            for c in result.clusters
+            for c in level
         ]
         return Proposals(candidates, result.nearest_distance, dict(result.timings_ms), "dgcm")
 
