@@ -15,7 +15,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.poses_per_object = 5  # random stable poses per target; the same seeds for every method
     c.library_seed = 0  # procedural library seed (the bundled model's data used 0)
     c.seed = 0  # trial seeds derive from it
-    c.depth_noise = False  # add the head camera's noise model to every observation
+    c.depth_noise = (
+        True  # every head-camera view through the structured-light sensor (robot/sensor.py)
+    )
     c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)
@@ -34,4 +36,10 @@ def get_config() -> ml_collections.ConfigDict:
     # it proposes nothing (a flat tape roll).
     c.incremental_baseline = "antipodal,heightmap"
     c.switch_distance = 0.9  # use DGCM-Net once the nearest feature distance is below this
+    # Semantic grasping (evaluate.py semantic): handle grasps of the target mugs, other mugs'
+    # as experience; 3 mugs x 16 queries = 48 handle-visible queries (about 60 % of views show
+    # the handle, so 40 views leave each mug a margin over the 18 it needs).
+    c.semantic_views_per_mug = 40
+    c.semantic_experiences_per_mug = 2
+    c.semantic_queries_per_mug = 16
     return c
