@@ -19,12 +19,12 @@ import numpy as np
 
 from render.objects.grasps import FINGER_PAD
 
-# Degrees. The baselines' top grasps that held in the paper protocol's 105 antipodal trials lie
-# within 13 degrees of vertical (a transfer adds up to about 5: 18), a chain of stored successes
-# reached 22 and more; its deliberate rim pinches of bowls lie 39-64 degrees from it (all held),
-# side grasps at 90 (docs/results.md, "Incremental learning"). 25 levels the first and leaves a
-# transfer error of 14 degrees before a rim pinch would be turned.
-MAX_TILT_DEG = 25.0
+# Degrees: halfway between the two groups the paper protocol produces (docs/results.md,
+# "Incremental learning"). Near vertical: the antipodal baseline's held top grasps (105 trials)
+# within 13 degrees, DGCM-Net's first top grasp of tape 7 at 22 (its chain of stored successes then
+# crept to 32). Deliberate: the baseline's bowl rim pinches at 39-64 (all held), DGCM-Net's
+# pitcher grasps at 52-76, side grasps at 90. 30 leaves 8 degrees of margin to either.
+MAX_TILT_DEG = 30.0
 
 
 def tilt_from_vertical(T_cam_grasp: np.ndarray, plane: np.ndarray) -> float:
