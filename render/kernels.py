@@ -2,9 +2,11 @@
 
 Rendering a 128 x 128 depth crop takes well under a millisecond here, so the per-pixel numpy work
 around it (a dozen full-image passes) would dominate data generation. These loops do the same
-arithmetic as their docstrings state, in a single sweep over the object's bounding box. They are
-the only implementation (``render.preprocess`` wraps them); tests check them against analytic
-answers and independent numpy code. Compiled code is cached next to this file on first use.
+arithmetic as their docstrings state, in a single sweep over the object's bounding box.
+``render.preprocess`` wraps them, and ``render.packing`` fuses data generation's post-render
+passes out of the same pieces (:func:`box_normal`, :func:`smoothed_depth`); tests check them
+against analytic answers and independent numpy code. Compiled code is cached next to this file
+on first use. No fast-math: results are bit for bit those of the stated IEEE arithmetic.
 
 Intrinsics are passed as ``fx, fy, cx, cy`` (pixels) with pixel centres at ``+0.5``.
 """
@@ -110,6 +112,54 @@ def smoothed_depth(
 
 
 @_jit
+def pixel_rays_xy(
+    r0: int, r1: int, c0: int, c1: int, fx: float, fy: float, cx: float, cy: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ray slopes through the pixel centres of columns c0:c1, ``x = (j + 0.5 - cx) / fx``, and
+    of rows r0:r1, ``y = (i + 0.5 - cy) / fy`` (the ray of pixel (i, j) is ``(x_j, y_i, 1)``)."""
+    xs = np.empty(c1 - c0)
+    ys = np.empty(r1 - r0)
+    for j in range(c0, c1):
+        xs[j - c0] = (j + 0.5 - cx) / fx
+    for i in range(r0, r1):
+        ys[i - r0] = (i + 0.5 - cy) / fy
+    return xs, ys
+
+
+@_jit
+def box_normal(
+    z: np.ndarray, a: int, b: int, x: float, y: float, fx: float, fy: float
+) -> tuple[float, float, float]:
+    """Unit normal (x, y, z) at box pixel (a, b) of smoothed depth ``z`` (bh, bw) float32, whose
+    ray is ``(x, y, 1)`` (:func:`pixel_rays_xy`), as :func:`surface_normals` defines it;
+    (0, 0, 0) when degenerate."""
+    bh, bw = z.shape
+    if bw == 1:
+        z_u = 0.0
+    elif b == 0:
+        z_u = z[a, 1] - z[a, 0]
+    elif b == bw - 1:
+        z_u = z[a, b] - z[a, b - 1]
+    else:
+        z_u = 0.5 * (z[a, b + 1] - z[a, b - 1])
+    if bh == 1:
+        z_v = 0.0
+    elif a == 0:
+        z_v = z[1, b] - z[0, b]
+    elif a == bh - 1:
+        z_v = z[a, b] - z[a - 1, b]
+    else:
+        z_v = 0.5 * (z[a + 1, b] - z[a - 1, b])
+    n_x = fx * z_u
+    n_y = fy * z_v
+    n_z = -(z[a, b] + n_x * x + n_y * y)
+    norm = math.sqrt(n_x * n_x + n_y * n_y + n_z * n_z)
+    if norm > 1e-12:
+        return n_x / norm, n_y / norm, n_z / norm
+    return 0.0, 0.0, 0.0
+
+
+@_jit
 def surface_normals(
     depth: np.ndarray,
     mask: np.ndarray,
@@ -134,38 +184,14 @@ def surface_normals(
     if r1 <= r0:
         return normals
     z = smoothed_depth(depth, valid, sigma, radius, r0, r1, c0, c1)
-    bh, bw = r1 - r0, c1 - c0
+    xs, ys = pixel_rays_xy(r0, r1, c0, c1, fx, fy, cx, cy)
     for i in range(r0, r1):
         for j in range(c0, c1):
-            if not valid[i, j]:
-                continue
-            a, b = i - r0, j - c0
-            if bw == 1:
-                z_u = 0.0
-            elif b == 0:
-                z_u = z[a, 1] - z[a, 0]
-            elif b == bw - 1:
-                z_u = z[a, b] - z[a, b - 1]
-            else:
-                z_u = 0.5 * (z[a, b + 1] - z[a, b - 1])
-            if bh == 1:
-                z_v = 0.0
-            elif a == 0:
-                z_v = z[1, b] - z[0, b]
-            elif a == bh - 1:
-                z_v = z[a, b] - z[a - 1, b]
-            else:
-                z_v = 0.5 * (z[a + 1, b] - z[a - 1, b])
-            x = (j + 0.5 - cx) / fx
-            y = (i + 0.5 - cy) / fy
-            n_x = fx * z_u
-            n_y = fy * z_v
-            n_z = -(z[a, b] + n_x * x + n_y * y)
-            norm = math.sqrt(n_x * n_x + n_y * n_y + n_z * n_z)
-            if norm > 1e-12:
-                normals[i, j, 0] = n_x / norm
-                normals[i, j, 1] = n_y / norm
-                normals[i, j, 2] = n_z / norm
+            if valid[i, j]:
+                n_x, n_y, n_z = box_normal(z, i - r0, j - c0, xs[j - c0], ys[i - r0], fx, fy)
+                normals[i, j, 0] = n_x
+                normals[i, j, 1] = n_y
+                normals[i, j, 2] = n_z
     return normals
 
 
@@ -287,7 +313,8 @@ def footprint_centroid(
         r = math.sqrt(px * px + py * py + pz * pz)
         cos_incidence = -(normals[k, 0] * px + normals[k, 1] * py + normals[k, 2] * pz) / r
         weight = cos_incidence * r / (pz * pz * pz)
-        acc += weight * points[k]
+        for c in range(3):  # not ``acc += weight * points[k]``: that allocates per point
+            acc[c] += weight * points[k, c]
         total += weight
     return acc / total
 
@@ -328,41 +355,19 @@ def quantise_and_measure(
     image border (then the object may extend beyond the image and the mean is partial), and
     their count."""
     h, w = depth.shape
-    for i in range(h):
+    acc = np.zeros(3)
+    n = 0
+    border = False
+    for i in range(h):  # one sweep: as quantising every pixel, then masked_mean_point
         for j in range(w):
             if depth[i, j] > 0:
                 depth[i, j] = np.float32(max(round(depth[i, j] / step), 1) * step)
-    return masked_mean_point(depth, depth > 0, fx, fy, cx, cy)
-
-
-@_jit
-def pack_crop(depth: np.ndarray, normals: np.ndarray, resolution: float) -> np.ndarray:
-    """Bytes of a crop as stored (render.shards): mask bits (``np.packbits`` order), then the
-    depth of the mask's pixels in units of ``resolution`` (uint16 little-endian), then their
-    normals x 127 (int8 x 3), pixels in row-major order. The mask is ``depth > 0``."""
-    h, w = depth.shape
-    n_mask = (h * w + 7) // 8
-    count = 0
-    for i in range(h):
-        for j in range(w):
-            if depth[i, j] > 0:
-                count += 1
-    out = np.zeros(n_mask + 5 * count, dtype=np.uint8)
-    k = 0
-    for i in range(h):
-        for j in range(w):
-            if depth[i, j] > 0:
-                bit = i * w + j
-                out[bit >> 3] |= np.uint8(128 >> (bit & 7))
-                q = min(max(round(depth[i, j] / resolution), 1), 65535)
-                out[n_mask + 2 * k] = q & 255
-                out[n_mask + 2 * k + 1] = q >> 8
-                for c in range(3):
-                    out[n_mask + 2 * count + 3 * k + c] = np.uint8(
-                        np.int8(round(normals[i, j, c] * 127.0)) & 255
-                    )
-                k += 1
-    return out
+                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
+                for r in range(3):
+                    acc[r] += p[r]
+                n += 1
+                border = border or i == 0 or j == 0 or i == h - 1 or j == w - 1
+    return acc / max(n, 1), border, n
 
 
 @_jit
@@ -382,3 +387,20 @@ def vdnoc_normalisation(
                     lo[r] = min(lo[r], p[r])
                     hi[r] = max(hi[r], p[r])
     return (hi + lo) / 2, np.maximum((hi - lo) / 2, 1e-6)
+
+
+@_jit
+def metric_depth(raw: np.ndarray, c: float, d: float, far_cut: np.float32) -> np.ndarray:
+    """(H, W) float32 metres of a bottom-up (H, W) float32 OpenGL depth read-back, top row first.
+
+    ``z = float32(d / (raw + c))`` (reversed-Z window depth to metric, float64 arithmetic); 0
+    where nothing was drawn (``raw <= 0``) or ``z >= far_cut``, as ``render.mjdepth`` defines it.
+    """
+    h, w = raw.shape
+    out = np.empty((h, w), dtype=np.float32)
+    for i in range(h):
+        for j in range(w):
+            r = raw[h - 1 - i, j]
+            z = np.float32(d / (np.float64(r) + c))
+            out[i, j] = 0.0 if r <= 0.0 or z >= far_cut else z
+    return out

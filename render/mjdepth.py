@@ -16,6 +16,8 @@ import os
 
 import numpy as np
 
+from render import kernels
+
 # System packages that provide the OpenGL back ends MuJoCo can use off-screen (Debian names).
 GL_PACKAGES = {
     "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglx-mesa0",
@@ -120,13 +122,12 @@ class OffscreenRenderer:
         extent = self.model.stat.extent
         near = np.float32(self.model.vis.map.znear * extent)
         far = np.float32(self.model.vis.map.zfar * extent)
-        # Reversed-Z perspective: window depth d in [0, 1] (1 at near) -> metric z.
+        # Reversed-Z perspective: window depth d in [0, 1] (1 at near) -> metric z; 0 where the
+        # buffer was cleared (to the far plane) or at the far plane. One compiled pass (numpy's
+        # five full-image temporaries took twice as long, ~5 % of a 128 x 128 render here).
         c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
         d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
-        z = (np.float64(d) / (self._raw.astype(np.float64) + np.float64(c))).astype(np.float32)
-        z[self._raw <= 0.0] = 0.0  # cleared to the far plane
-        z[z >= far * 0.9999] = 0.0
-        return np.flipud(z).copy()
+        return kernels.metric_depth(self._raw, float(c), float(d), np.float32(far * 0.9999))
 
     def close(self) -> None:
         if self._con is not None:

@@ -116,8 +116,13 @@ def surface_normals(
         float(K[0, 2]),
         float(K[1, 2]),
         float(sigma_px),
-        int(np.ceil(2 * sigma_px)),
+        normal_radius_px(sigma_px),
     )
+
+
+def normal_radius_px(sigma_px: float) -> int:
+    """Radius in pixels of the normals' Gaussian of ``sigma_px`` pixels (truncated at 2 sigma)."""
+    return int(np.ceil(2 * sigma_px))
 
 
 def vdnoc_normalisation(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -176,15 +181,19 @@ def finish_crop(
     K_crop = window.K_crop(K)
     mask = np.asarray(mask_crop, dtype=bool) & (depth_crop > 0)
     depth_crop = np.where(mask, depth_crop, 0).astype(np.float32)
-    count = int(np.count_nonzero(mask))
+    require_mask_pixels(int(np.count_nonzero(mask)))
+    normals = surface_normals(depth_crop, mask, K_crop)
+    center, extent = kernels.vdnoc_normalisation(depth_crop, mask, *intrinsic_params(K_crop))
+    return Crop(window, np.asarray(K, dtype=np.float64), depth_crop, mask, normals, center, extent)
+
+
+def require_mask_pixels(count: int) -> None:
+    """PreprocessError unless a crop's object mask has ``count >= MIN_MASK_PIXELS`` pixels."""
     if count < MIN_MASK_PIXELS:
         raise PreprocessError(
             f"only {count} object pixels with valid depth in the crop (need at least "
             f"{MIN_MASK_PIXELS}): the mask is empty, tiny, or lies on missing depth"
         )
-    normals = surface_normals(depth_crop, mask, K_crop)
-    center, extent = kernels.vdnoc_normalisation(depth_crop, mask, *intrinsic_params(K_crop))
-    return Crop(window, np.asarray(K, dtype=np.float64), depth_crop, mask, normals, center, extent)
 
 
 def as_metres(depth: np.ndarray) -> np.ndarray:

@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from render import kernels
 from render.synth import RenderedSample
 from render.tempfiles import fsync_dir, temp_path
 
@@ -73,10 +72,15 @@ class EncodedImages:
 
 
 def encode_images(sample: RenderedSample, depth_resolution_m: float) -> bytes:
-    """Mask bits, then depth and normals of the mask's pixels only, then the visible bits."""
-    crop = sample.crop
-    packed = kernels.pack_crop(crop.depth, crop.normals, depth_resolution_m)
-    return packed.tobytes() + np.packbits(sample.visible).tobytes()
+    """Mask bits, then depth and normals of the mask's pixels only, then the visible bits (as
+    render.synth packed them; ``depth_resolution_m`` is the manifest's, checked against theirs).
+    """
+    if sample.depth_resolution_m != depth_resolution_m:
+        raise ValueError(
+            f"sample {sample.index} holds depth in units of {sample.depth_resolution_m} m, not "
+            f"the dataset's {depth_resolution_m} m: render it with the dataset's config"
+        )
+    return sample.images
 
 
 def decode_images(blob: bytes, size: int, num_points: int | None = None) -> EncodedImages:
@@ -116,12 +120,12 @@ def sample_meta(sample: RenderedSample, g: int) -> dict[str, np.ndarray]:
         "scale_index": np.int32(sample.index.scale_index),
         "T_cam_obj": sample.T_cam_obj,
         "scale": sample.scale,
-        "vdnoc_center": sample.crop.vdnoc_center,
-        "vdnoc_extent": sample.crop.vdnoc_extent,
-        "crop_box": sample.crop.window.box,
-        "K_crop": sample.crop.K_crop,
+        "vdnoc_center": sample.vdnoc_center,
+        "vdnoc_extent": sample.vdnoc_extent,
+        "crop_box": sample.window.box,
+        "K_crop": sample.K_crop,
         "view": np.array([v.azimuth, v.elevation, v.roll, v.distance, *v.pixel]),
-        "visible_count": np.int32(sample.visible.sum()),
+        "visible_count": np.int32(sample.visible_count),
     }
 
 

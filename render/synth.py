@@ -25,10 +25,16 @@ from typing import TYPE_CHECKING
 import ml_collections
 import numpy as np
 
-from render import kernels
+from render import kernels, packing
 from render.camera import CropWindow, Intrinsics, crop_window
 from render.poses import PoseSampler, ViewParams, pose_from_view
-from render.preprocess import Crop, finish_crop, intrinsic_params
+from render.preprocess import (
+    NORMAL_SIGMA_PX,
+    Crop,
+    intrinsic_params,
+    normal_radius_px,
+    require_mask_pixels,
+)
 from render.view_scene import ObjectViewRenderer
 
 if TYPE_CHECKING:
@@ -58,15 +64,38 @@ def num_samples(config: ml_collections.ConfigDict, num_objects: int) -> int:
 
 
 @dataclass(frozen=True)
+class SampleSettings:
+    """The config fields read for every sample, read once (a ConfigDict lookup costs ~2 us)."""
+
+    seed: int
+    poses_per_object: int
+    scales_per_pose: int
+    crop_size: int  # S, pixels
+    crop_extent_m: float
+    depth_resolution_m: float
+    visibility_tolerance_m: float
+
+    @classmethod
+    def of(cls, config: ml_collections.ConfigDict) -> SampleSettings:
+        return cls(**{name: config[name] for name in cls.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
 class RenderedSample:
-    """A sample before encoding. ``crop`` holds depth, mask, normals, VD-NOC (S x S)."""
+    """A sample as stored: its images' bytes (render.packing layout: mask, depth in units of
+    ``depth_resolution_m``, normals, visible surface points) and its per-sample numbers."""
 
     index: SampleIndex
     view: ViewParams
     T_cam_obj: np.ndarray  # (4, 4)
     scale: np.ndarray  # (3,)
-    crop: Crop
-    visible: np.ndarray  # (N,) bool over the object's surface points
+    window: CropWindow
+    K_crop: np.ndarray  # (3, 3) intrinsics of the S x S crop
+    vdnoc_center: np.ndarray  # (3,) eq. 1 normalisation of the mask's points, metres
+    vdnoc_extent: np.ndarray  # (3,)
+    images: bytes
+    depth_resolution_m: float
+    visible_count: int  # of the object's N surface points
 
 
 @dataclass
@@ -80,6 +109,7 @@ class _Job:
     points: np.ndarray  # (N, 3) posed surface samples, camera frame
     normals: np.ndarray  # (N, 3)
     window: CropWindow
+    K_crop: np.ndarray  # (3, 3) of ``window``
     depth: np.ndarray | None = None  # (S, S) metres once rendered
 
 
@@ -107,6 +137,7 @@ class SampleRenderer:
 
     def __init__(self, config: ml_collections.ConfigDict, objects: Sequence[ObjectModel]) -> None:
         self.config = config
+        self.settings = SampleSettings.of(config)
         self.objects = objects
         self.camera = Intrinsics(**config.camera)
         self.K = self.camera.K
@@ -154,7 +185,7 @@ class SampleRenderer:
         key = (object_index, pose_index)
         if key not in self._pose_cache:
             self._pose_cache.clear()  # samples come in pose order: one entry is enough
-            rng = np.random.default_rng([self.config.seed, object_index, pose_index])
+            rng = np.random.default_rng([self.settings.seed, object_index, pose_index])
             cylindrical = self.objects[object_index].symmetry == "cylindrical"
             view = self.sampler.view(rng, cylindrical)
             scales = self.sampler.scales(rng, cylindrical)
@@ -172,12 +203,41 @@ class SampleRenderer:
             self.use_objects([k])
         assert self._views is not None
         local = self._view_objects.index(k)
-        return self._views.depth(local, job.T_cam_obj, job.scale, job.window.K_crop(self.K))
+        return self._views.depth(local, job.T_cam_obj, job.scale, job.K_crop)
 
     def _quantise_and_measure(self, job: _Job):
         # Quantise now, so everything derived here matches what a reader derives from storage.
         return kernels.quantise_and_measure(
-            job.depth, self.config.depth_resolution_m, *intrinsic_params(job.window.K_crop(self.K))
+            job.depth, self.settings.depth_resolution_m, *intrinsic_params(job.K_crop)
+        )
+
+    def _record(self, job: _Job) -> RenderedSample:
+        """The finished sample: normals, VD-NOC normalisation, visibility and its stored bytes
+        in one compiled call (:func:`render.packing.sample_record`)."""
+        cfg = self.settings
+        images, center, extent, count, visible = packing.sample_record(
+            job.depth,
+            *intrinsic_params(job.K_crop),
+            NORMAL_SIGMA_PX,
+            normal_radius_px(NORMAL_SIGMA_PX),
+            cfg.depth_resolution_m,
+            job.points,
+            job.normals,
+            cfg.visibility_tolerance_m,
+        )
+        require_mask_pixels(count)
+        return RenderedSample(
+            job.index,
+            job.view,
+            job.T_cam_obj,
+            job.scale,
+            job.window,
+            job.K_crop,
+            center,
+            extent,
+            images.tobytes(),
+            cfg.depth_resolution_m,
+            visible,
         )
 
     def render(self, g: int) -> RenderedSample:
@@ -191,7 +251,7 @@ class SampleRenderer:
         working set evicts everything else), which makes the whole ~1.1x faster here than
         interleaving the stages sample by sample.
         """
-        cfg = self.config
+        cfg = self.settings
         t = time.perf_counter()
         jobs = [self._plan(g) for g in gs]
         t = self._tick("pose", t)
@@ -205,7 +265,7 @@ class SampleRenderer:
                 again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
                 shift = np.abs(again.box - job.window.box).max() * cfg.crop_size / job.window.w
                 if shift > RECROP_TOLERANCE_PX:
-                    job.window = again
+                    job.window, job.K_crop = again, again.K_crop(self.K)
                     recrop.append(job)
         t = self._tick("measure", t)
         for job in recrop:
@@ -213,26 +273,14 @@ class SampleRenderer:
             self._quantise_and_measure(job)
         self.stats["recrops"] += len(recrop)
         t = self._tick("render", t)
-        crops = [finish_crop(job.window, self.K, job.depth, job.depth > 0) for job in jobs]
-        t = self._tick("normals_vdnoc", t)
-        samples = [
-            RenderedSample(
-                job.index,
-                job.view,
-                job.T_cam_obj,
-                job.scale,
-                crop,
-                visible_points(job.points, job.normals, crop, cfg.visibility_tolerance_m),
-            )
-            for job, crop in zip(jobs, crops, strict=True)
-        ]
-        self._tick("visibility", t)
+        samples = [self._record(job) for job in jobs]
+        self._tick("record", t)
         self.stats["samples"] += len(samples)
         return samples
 
     def _plan(self, g: int) -> _Job:
         """Pose, scale, posed surface samples and the predicted crop window of sample ``g``."""
-        cfg = self.config
+        cfg = self.settings
         index = sample_index(g, cfg.poses_per_object, cfg.scales_per_pose)
         view, T, scales = self.pose(index.object_index, index.pose_index)
         scale = scales[index.scale_index]
@@ -241,7 +289,7 @@ class SampleRenderer:
             points, normals, self.K[0, 0], CENTROID_CELL_PX, CENTROID_DEPTH_TOLERANCE_M
         )
         window = crop_window(center, self.K, cfg.crop_extent_m, cfg.crop_size)
-        return _Job(index, view, T, scale, points, normals, window)
+        return _Job(index, view, T, scale, points, normals, window, window.K_crop(self.K))
 
     def close(self) -> None:
         if self._views is not None:

@@ -1,0 +1,115 @@
+"""A rendered sample's stored bytes in one compiled call (data generation's post-render work).
+
+:func:`sample_record` does in one sweep over the object's box what :func:`render.preprocess.
+finish_crop` (normals, VD-NOC normalisation), :func:`render.kernels.visible_points` and the
+shard encoding (render.shards) do in a dozen passes with full-image temporaries: for a depth
+crop whose object mask is ``depth > 0`` (rendered and quantised), the same numbers, bit for bit.
+tests/test_packing.py checks it against that unfused path.
+
+Layout (render.shards ``FORMAT`` 1): mask bits (``np.packbits`` order), the depth of the M mask
+pixels in units of ``resolution`` (uint16 little-endian), their normals x 127 (int8 x 3), pixels
+in row-major order; then the visible surface points' bits (``np.packbits`` order).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from render.kernels import box_normal, pixel_point, pixel_rays_xy, smoothed_depth
+
+_jit = numba.njit(
+    cache=True, nogil=True, fastmath=False
+)  # as render.kernels: exact IEEE arithmetic
+
+
+@_jit
+def mask_summary(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float):
+    """Count, box ``(r0, r1, c0, c1)`` (half-open) and VD-NOC centre (3,) and extent (3,) of the
+    pixels with ``depth > 0``, as :func:`render.kernels.vdnoc_normalisation` and ``mask_bbox``."""
+    h, w = depth.shape
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    r0, r1, c0, c1 = h, -1, w, -1
+    count = 0
+    for i in range(h):
+        for j in range(w):
+            if depth[i, j] > 0:
+                count += 1
+                r0, r1, c0, c1 = min(r0, i), max(r1, i), min(c0, j), max(c1, j)
+                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
+                for r in range(3):
+                    lo[r] = min(lo[r], p[r])
+                    hi[r] = max(hi[r], p[r])
+    return count, (r0, r1 + 1, c0, c1 + 1), (hi + lo) / 2, np.maximum((hi - lo) / 2, 1e-6)
+
+
+@_jit
+def sample_record(
+    depth: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    sigma: float,
+    radius: int,
+    resolution: float,
+    points: np.ndarray,
+    point_normals: np.ndarray,
+    tolerance: float,
+):
+    """The stored bytes of a (S, S) float32 depth crop (metres, mask ``depth > 0``) seen through
+    ``fx, fy, cx, cy`` and of its object's camera-frame surface points (N, 3) with normals (N, 3).
+
+    Normals as ``surface_normals(depth, depth > 0, ..., sigma, radius)``; a point is visible as
+    in ``visible_points(points, point_normals, depth, ..., tolerance)``.
+
+    Returns:
+        bytes (uint8 array, layout above), VD-NOC centre (3,) and extent (3,) of the mask's
+        points, the mask's pixel count M and the visible count.
+    """
+    h, w = depth.shape
+    count, box, center, extent = mask_summary(depth, fx, fy, cx, cy)
+    n_mask = (h * w + 7) // 8
+    n_points = points.shape[0]
+    out = np.zeros(n_mask + 5 * count + (n_points + 7) // 8, dtype=np.uint8)
+    if count:
+        pad = radius + 2
+        r0, r1 = max(box[0] - pad, 0), min(box[1] + pad, h)
+        c0, c1 = max(box[2] - pad, 0), min(box[3] + pad, w)
+        z = smoothed_depth(depth, depth > 0, sigma, radius, r0, r1, c0, c1)
+        xs, ys = pixel_rays_xy(r0, r1, c0, c1, fx, fy, cx, cy)
+        k = 0
+        for i in range(box[0], box[1]):
+            for j in range(box[2], box[3]):
+                if depth[i, j] <= 0:
+                    continue
+                bit = i * w + j
+                out[bit >> 3] |= np.uint8(128 >> (bit & 7))
+                q = min(max(round(depth[i, j] / resolution), 1), 65535)
+                out[n_mask + 2 * k] = q & 255
+                out[n_mask + 2 * k + 1] = q >> 8
+                normal = box_normal(z, i - r0, j - c0, xs[j - c0], ys[i - r0], fx, fy)
+                for c in range(3):
+                    stored = np.float32(normal[c])  # the float32 normal image's value
+                    out[n_mask + 2 * count + 3 * k + c] = np.uint8(
+                        np.int8(round(stored * 127.0)) & 255
+                    )
+                k += 1
+    tail = n_mask + 5 * count
+    visible = 0
+    for k in range(n_points):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        n_dot_p = point_normals[k, 0] * px + point_normals[k, 1] * py + point_normals[k, 2] * pz
+        if pz <= 0 or n_dot_p >= 0:
+            continue
+        u = math.floor(fx * px / pz + cx)
+        v = math.floor(fy * py / pz + cy)
+        if 0 <= u < w and 0 <= v < h:
+            d = depth[v, u]
+            if d > 0 and abs(pz - d) < tolerance:
+                out[tail + (k >> 3)] |= np.uint8(128 >> (k & 7))
+                visible += 1
+    return out, center, extent, count, visible
