@@ -24,8 +24,9 @@ massless and hidden from renders, and the visual mesh carries the mass (``densit
 capped at ``max_mass``) and inertia and never collides.
 
 The head camera renders depth through ``render.mjdepth.OffscreenRenderer`` with the Xtion's exact
-pinhole intrinsics (``HEAD_CAMERA_K``, 640 x 480); ``depth_noise`` is an optional sensor noise
-model. Units: metres, radians, seconds; poses are (4, 4) ``T_a_b`` (docs/design.md section 2).
+pinhole intrinsics (``HEAD_CAMERA_K``, 640 x 480), ideal; ``robot/sensor.py`` models what the
+structured-light sensor makes of it. Units: metres, radians, seconds; poses are (4, 4)
+``T_a_b`` (docs/design.md section 2).
 """
 
 from __future__ import annotations
@@ -250,36 +251,6 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
         geom.condim = 6
         geom.friction = [config.friction, config.torsional_friction, config.rolling_friction]
     return spec, HSRLayout()
-
-
-# ------------------------------------------------------------------------------------ noise
-
-
-def depth_noise(
-    depth: np.ndarray,
-    rng: np.random.Generator,
-    sigma_1m: float = 0.0015,
-    dropout: float = 0.01,
-    edge_dropout: float = 0.3,
-) -> np.ndarray:
-    """A structured-light depth noise model: returns a noisy (H, W) float32 copy of ``depth``.
-
-    Gaussian noise with standard deviation ``sigma_1m * z**2`` (metres; z in metres), random
-    dropouts (0) of a fraction ``dropout`` of the pixels, and of a fraction ``edge_dropout`` of the
-    pixels at depth discontinuities (a neighbour more than 2 cm away). Pixels without a return stay
-    0. All randomness comes from ``rng``.
-    """
-    z = np.asarray(depth, dtype=np.float32)
-    out = z + (rng.standard_normal(z.shape) * sigma_1m * z.astype(np.float64) ** 2).astype(
-        np.float32
-    )
-    padded = np.pad(z, 1, mode="edge")
-    edge = np.zeros(z.shape, dtype=bool)
-    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        edge |= np.abs(padded[dy : dy + z.shape[0], dx : dx + z.shape[1]] - z) > 0.02
-    drop = rng.random(z.shape) < np.where(edge, edge_dropout, dropout)
-    out[drop | (z <= 0.0)] = 0.0
-    return out
 
 
 # ------------------------------------------------------------------------------------ scene
@@ -509,7 +480,8 @@ class Scene:
     # -- images --------------------------------------------------------------------------------
     def head_depth(self) -> np.ndarray:
         """(480, 640) float32 depth in metres along the head camera's optical axis, 0 where
-        nothing is hit or outside ``config.depth_range``. Ideal (noise-free): see ``depth_noise``."""
+        nothing is hit or outside ``config.depth_range``. Ideal: ``robot.sensor`` models the
+        sensor."""
         if self._renderer is None:
             w, h = HEAD_CAMERA_SIZE
             self._renderer = OffscreenRenderer(self.model, w, h)

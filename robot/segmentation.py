@@ -24,9 +24,10 @@ Steps of :func:`segment_object`:
    at least ``min_object_points`` points.
 
 The mask is full resolution. Points within ``min_height`` (6 mm) of the table are never in it:
-the object's bottom 6 mm are lost to the contact band. 6 mm is four standard deviations of the
-head camera's noise model (:func:`robot.scene.depth_noise`) at 1.1 m, so noisy table pixels stay
-out; 1 cm, the earlier value, left only the top 2 mm of a 12 mm tape roll.
+the object's bottom 6 mm are lost to the contact band. 6 mm is about four standard deviations
+of the table's heights seen through the head camera's sensor model (``robot/sensor.py``: 1.4 mm,
+robust, over the can's trial scene), so noisy table pixels stay out (0.03 % exceed it, scattered,
+too few for a cluster); 1 cm, the earlier value, left only the top 2 mm of a 12 mm tape roll.
 
 Frames and units: OpenCV camera frame, metres. A plane is ``(a, b, c, d)`` with
 ``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit normal pointing towards the camera, so ``d > 0``

@@ -1,7 +1,8 @@
 """One simulated grasp trial, decided by physics (the paper's robot protocol).
 
 1. The scene is reset: robot neutral, the object dropped in a random stable pose and settled.
-2. The head camera's depth is rendered (optionally with sensor noise).
+2. The head camera's depth is rendered (optionally through the structured-light sensor model,
+   ``robot/sensor.py``).
 3. The object is segmented from the depth alone (RANSAC table plane, points above it, cluster).
 4. The method proposes grasps; candidates wider than the hand, unreachable by whole-body IK, or
    whose hand collides with the table or object at the grasp or pre-grasp (even when backed off
@@ -26,8 +27,9 @@ from render.objects import MAX_GRASP_WIDTH
 from robot.baselines import Candidate
 from robot.execution import check_grasp, execute_grasp
 from robot.methods import Observation
-from robot.scene import Scene, depth_noise
+from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
+from robot.sensor import structured_light_depth
 
 DEFAULT_MAX_CANDIDATES = 10
 
@@ -82,10 +84,11 @@ def feasible_pose(
 
 
 def observe(scene: Scene, noise_seed: int | None) -> np.ndarray:
-    """(480, 640) float32 head-camera depth, with the sensor noise model when seeded."""
+    """(480, 640) float32 head-camera depth in metres (0 = no return): ideal, or through the
+    structured-light sensor model (``robot.sensor``) with randomness from ``noise_seed``."""
     depth = scene.head_depth()
     if noise_seed is not None:
-        depth = depth_noise(depth, np.random.default_rng(noise_seed))
+        depth = structured_light_depth(depth, scene.K, np.random.default_rng(noise_seed))
     return depth
 
 

@@ -16,7 +16,9 @@ from robot import hsr as hsr_module
 from robot.execution import check_grasp, execute_grasp, hand_collides
 from robot.hsr import HEAD_CAMERA_K, HSR, HSR_XML, MAX_OPENING, WHOLE_BODY_JOINTS
 from robot.ik import WholeBodyIK
-from robot.scene import SCENE_XML, Scene, SceneConfig, apply_config, depth_noise
+from robot.scene import SCENE_XML, Scene, SceneConfig, apply_config
+from robot.segmentation import segment_object
+from robot.trial import observe
 
 # docs/design.md section 6: the real robot's joints and ranges.
 REAL_RANGES = {
@@ -327,13 +329,22 @@ def test_bad_grasps_become_outcomes_not_exceptions(scene):
     assert outcome.reason == "error" and not outcome.success and "finite" in outcome.detail
 
 
-def test_external_view_and_depth_noise(scene):
+def test_external_view(scene):
     rgb = scene.render_external(160, 120)
     assert rgb.shape == (120, 160, 3) and rgb.dtype == np.uint8 and rgb.std() > 10
-    depth = np.full((48, 64), 1.5, dtype=np.float32)
-    depth[:, :8] = 0.0
-    noisy = depth_noise(depth, np.random.default_rng(3))
-    np.testing.assert_array_equal(noisy, depth_noise(depth, np.random.default_rng(3)))
-    assert np.all(noisy[:, :8] == 0.0)
-    kept = noisy[:, 8:][noisy[:, 8:] > 0]
-    assert 0.0 < np.std(kept - 1.5) < 0.02
+
+
+def test_the_object_segments_through_the_sensor_model(scene):
+    """The head camera's view through the structured-light model (robot/sensor.py) still gives
+    the table and the can: the plane within 1 deg and 5 mm of the ideal view's (about 100k
+    table pixels with 2 mm noise leave the fit far tighter), the mask overlapping the ideal
+    one by 80 % (the sensor loses the can's silhouette band, ~2 px of a ~60 px wide can, and its
+    projector shadow lies on the table, not the can)."""
+    ideal, noisy = observe(scene, None), observe(scene, 5)
+    assert 0 < np.mean(noisy == 0) - np.mean(ideal == 0) < 0.2
+    reference = segment_object(ideal, scene.K, rng_seed=0)
+    seen = segment_object(noisy, scene.K, rng_seed=0)
+    tilt = np.degrees(np.arccos(min(1.0, abs(reference.plane[:3] @ seen.plane[:3]))))
+    assert tilt < 1.0 and abs(reference.plane[3] - seen.plane[3]) < 0.005
+    overlap = (reference.mask & seen.mask).sum() / (reference.mask | seen.mask).sum()
+    assert overlap > 0.8, overlap

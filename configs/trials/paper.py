@@ -15,7 +15,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.poses_per_object = 5  # random stable poses per target; the same seeds for every method
     c.library_seed = 0  # procedural library seed (the bundled model's data used 0)
     c.seed = 0  # trial seeds derive from it
-    c.depth_noise = False  # add the head camera's noise model to every observation
+    c.depth_noise = True  # head-camera views through the sensor model (robot/sensor.py)
     c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)

@@ -17,10 +17,13 @@ from robot.scene import Scene
 from robot.segmentation import SegmentationError
 
 
-def table_views(objects: Sequence[ObjectModel], views: int, seed: int, kind: str = "top"):
+def table_views(
+    objects: Sequence[ObjectModel], views: int, seed: int, kind: str = "top", noise: bool = False
+):
     """``views`` annotated head-camera views of each object on the table
-    (``dgcmjax.experience.offline`` View rows, one list per object), segmented as trial inputs
-    are. Views whose segmentation fails are replaced by new poses."""
+    (``dgcmjax.experience.offline`` View rows, one list per object), seen (through the sensor
+    model with ``noise``) and segmented as trial inputs are. Views whose segmentation fails are
+    replaced by new poses."""
     from dgcmjax.experience.offline import View
 
     per_object = []
@@ -28,7 +31,7 @@ def table_views(objects: Sequence[ObjectModel], views: int, seed: int, kind: str
         scene, rows, attempt = Scene(obj), [], 0
         while len(rows) < views and attempt < 3 * views:
             try:
-                v = annotated_view(scene, seed + 7919 * k + attempt, kind)
+                v = annotated_view(scene, seed + 7919 * k + attempt, kind, noise)
             except SegmentationError:
                 attempt += 1
                 continue
@@ -63,7 +66,7 @@ def run_offline(
 
     model = load_model(model_path)
     objects = protocol_objects(config.offline_objects, config.target_instances, config.library_seed)
-    per_object = table_views(objects, views, config.seed)
+    per_object = table_views(objects, views, config.seed, noise=config.depth_noise)
     curves: dict[str, dict[str, list]] = {}
     for database in ("same-class", "all"):
         curves[database] = {}

@@ -37,14 +37,15 @@ class AnnotatedView:
     class_name: str
 
 
-def observe_on_table(scene: Scene, seed: int) -> Observation:
-    """Reset ``scene`` with ``seed``, look with the head camera and segment the object.
+def observe_on_table(scene: Scene, seed: int, noise: bool = False) -> Observation:
+    """Reset ``scene`` with ``seed``, look with the head camera (through the sensor model with
+    ``noise``, its randomness from ``seed`` as a trial's) and segment the object.
 
     Raises:
         SegmentationError: the object could not be segmented.
     """
     scene.reset(seed)
-    depth = observe(scene, None)
+    depth = observe(scene, seed if noise else None)
     return Observation(depth, scene.K, segment_object(depth, scene.K, rng_seed=seed))
 
 
@@ -60,13 +61,16 @@ def annotations_in_camera(scene: Scene, kinds: Sequence[str]) -> list[tuple[np.n
     return [(T_cam_obj @ g.T_obj_grasp, g.width) for g in scene.obj.grasps if g.kind in kinds]
 
 
-def annotated_view(scene: Scene, seed: int, kind: str = "top") -> AnnotatedView:
-    """A view of the object on the table with its canonical (first) grasp of ``kind``.
+def annotated_view(
+    scene: Scene, seed: int, kind: str = "top", noise: bool = False
+) -> AnnotatedView:
+    """A view of the object on the table with its canonical (first) grasp of ``kind`` (through
+    the sensor model with ``noise``).
 
     Raises:
         SegmentationError: the object could not be segmented.
     """
-    observation = observe_on_table(scene, seed)
+    observation = observe_on_table(scene, seed, noise)
     grasp = annotation_grasp(scene.obj, kind)
     T_cam = camera_from_object(scene) @ grasp.T_obj_grasp
     return AnnotatedView(observation, T_cam, grasp.width, scene.obj.object_id, scene.obj.class_name)
@@ -119,6 +123,7 @@ def build_experience_database(
     baseline_trials: int = 0,
     baseline: str = "antipodal",
     verify: bool = False,
+    noise: bool = False,
 ):
     """The prior experience of a trial protocol, from objects that are never trial targets.
 
@@ -128,7 +133,8 @@ def build_experience_database(
     (experience the robot collected itself, as in incremental learning: grasps known to hold in
     this simulator). With ``verify``, an annotated grasp is stored only when the robot, executing
     it on that very view, holds the object (the database keeps successful grasps only, as the
-    paper's does). Resumable: what is stored already (by its source tag) is skipped.
+    paper's does). With ``noise`` every view and trial sees through the sensor model, seeded by
+    its own seed. Resumable: what is stored already (by its source tag) is skipped.
     """
     db = open_or_create_database(directory, model, model_path)
     done = {g.source for g in db.groups()}
@@ -141,7 +147,7 @@ def build_experience_database(
             scene = scene or Scene(obj)
             view_seed = seed + 1000 * k + 17
             try:
-                observation = observe_on_table(scene, view_seed)
+                observation = observe_on_table(scene, view_seed, noise)
             except SegmentationError:
                 continue
             for a, (T_cam, width) in enumerate(annotations_in_camera(scene, kinds)):
@@ -161,6 +167,7 @@ def build_experience_database(
                 trial_id,
                 k,
                 seed + 7 * index + 31 * k + 5,
+                noise=noise,
                 on_success=success_recorder(db, model, obj, trial_id),
             )
         if scene is not None:
@@ -194,6 +201,7 @@ def prior_experience(config: ml_collections.ConfigDict, model, model_path: str, 
         config.experience_trials,
         config.experience_baseline,
         config.verify_annotations,
+        config.depth_noise,
     )
 
 

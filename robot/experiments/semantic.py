@@ -42,7 +42,9 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     n, queries = config.semantic_experiences_per_mug, config.semantic_queries_per_mug
     model = load_model(model_path)
     mugs = protocol_objects("mug", config.target_instances, config.library_seed)
-    per_object = table_views(mugs, config.semantic_views_per_mug, config.seed, kind="handle")
+    per_object = table_views(
+        mugs, config.semantic_views_per_mug, config.seed, "handle", config.depth_noise
+    )
     S = model.config.crop_size
     visible = [[v for v in rows if handle_visible(v, S)] for rows in per_object]
     for mug, rows in zip(mugs, visible, strict=True):
