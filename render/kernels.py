@@ -355,6 +355,7 @@ def quantise_and_measure(
     image border (then the object may extend beyond the image and the mean is partial), and
     their count."""
     h, w = depth.shape
+    xs, ys = pixel_rays_xy(0, h, 0, w, fx, fy, cx, cy)
     acc = np.zeros(3)
     n = 0
     border = False
@@ -362,7 +363,8 @@ def quantise_and_measure(
         for j in range(w):
             if depth[i, j] > 0:
                 depth[i, j] = np.float32(max(round(depth[i, j] / step), 1) * step)
-                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
+                z = np.float64(depth[i, j])
+                p = (xs[j] * z, ys[i] * z, z)  # = pixel_point(i, j, z, ...), a division less
                 for r in range(3):
                     acc[r] += p[r]
                 n += 1

@@ -18,17 +18,17 @@ import math
 import numba
 import numpy as np
 
-from render.kernels import box_normal, pixel_point, pixel_rays_xy, smoothed_depth
+from render.kernels import box_normal, pixel_rays_xy, smoothed_depth
 
-_jit = numba.njit(
-    cache=True, nogil=True, fastmath=False
-)  # as render.kernels: exact IEEE arithmetic
+# As render.kernels: no fast-math, so the arithmetic is exactly the unfused kernels'.
+_jit = numba.njit(cache=True, nogil=True, fastmath=False)
 
 
 @_jit
-def mask_summary(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float):
+def mask_summary(depth: np.ndarray, xs: np.ndarray, ys: np.ndarray):
     """Count, box ``(r0, r1, c0, c1)`` (half-open) and VD-NOC centre (3,) and extent (3,) of the
-    pixels with ``depth > 0``, as :func:`render.kernels.vdnoc_normalisation` and ``mask_bbox``."""
+    pixels with ``depth > 0`` whose rays are ``(xs[j], ys[i], 1)`` (:func:`pixel_rays_xy` of the
+    whole image), as :func:`render.kernels.vdnoc_normalisation` and ``mask_bbox``."""
     h, w = depth.shape
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
@@ -39,7 +39,8 @@ def mask_summary(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float):
             if depth[i, j] > 0:
                 count += 1
                 r0, r1, c0, c1 = min(r0, i), max(r1, i), min(c0, j), max(c1, j)
-                p = pixel_point(i, j, np.float64(depth[i, j]), fx, fy, cx, cy)
+                z = np.float64(depth[i, j])
+                p = (xs[j] * z, ys[i] * z, z)  # = pixel_point(i, j, z, ...), a division less
                 for r in range(3):
                     lo[r] = min(lo[r], p[r])
                     hi[r] = max(hi[r], p[r])
@@ -71,7 +72,8 @@ def sample_record(
         points, the mask's pixel count M and the visible count.
     """
     h, w = depth.shape
-    count, box, center, extent = mask_summary(depth, fx, fy, cx, cy)
+    xs, ys = pixel_rays_xy(0, h, 0, w, fx, fy, cx, cy)
+    count, box, center, extent = mask_summary(depth, xs, ys)
     n_mask = (h * w + 7) // 8
     n_points = points.shape[0]
     out = np.zeros(n_mask + 5 * count + (n_points + 7) // 8, dtype=np.uint8)
@@ -80,7 +82,6 @@ def sample_record(
         r0, r1 = max(box[0] - pad, 0), min(box[1] + pad, h)
         c0, c1 = max(box[2] - pad, 0), min(box[3] + pad, w)
         z = smoothed_depth(depth, depth > 0, sigma, radius, r0, r1, c0, c1)
-        xs, ys = pixel_rays_xy(r0, r1, c0, c1, fx, fy, cx, cy)
         k = 0
         for i in range(box[0], box[1]):
             for j in range(box[2], box[3]):
@@ -91,7 +92,7 @@ def sample_record(
                 q = min(max(round(depth[i, j] / resolution), 1), 65535)
                 out[n_mask + 2 * k] = q & 255
                 out[n_mask + 2 * k + 1] = q >> 8
-                normal = box_normal(z, i - r0, j - c0, xs[j - c0], ys[i - r0], fx, fy)
+                normal = box_normal(z, i - r0, j - c0, xs[j], ys[i], fx, fy)
                 for c in range(3):
                     stored = np.float32(normal[c])  # the float32 normal image's value
                     out[n_mask + 2 * count + 3 * k + c] = np.uint8(

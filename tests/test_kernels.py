@@ -138,9 +138,8 @@ def test_quantise_and_measure_in_one_sweep_is_quantise_then_mean(seed):
     mean, on_border, count = kernels.quantise_and_measure(depth, RESOLUTION_M, *intrinsic_params(K))
     assert depth.tobytes() == want.tobytes()
     assert count == len(points) and on_border == border
-    # The kernel sums the n points in order, numpy pairwise: each sum is within n eps max|p|
-    # (n < 2400, eps 1.1e-16, |p| < 3 m) of the exact one, so the means agree to 1e-12 m.
-    np.testing.assert_allclose(mean, points.mean(axis=0), rtol=0, atol=1e-12)
+    # cumsum adds the points in row-major order, as the kernel does (mean() would sum pairwise).
+    assert mean.tolist() == (points.cumsum(axis=0)[-1] / len(points)).tolist()
 
 
 def numpy_metric_depth(raw: np.ndarray, c: float, d: float, far_cut: np.float32) -> np.ndarray:
