@@ -8,7 +8,8 @@ return) into what such a sensor returns, in this order:
    ``baseline_m`` along the camera's +x axis, so background beside the left edge of anything in
    front is unlit: a band ``b f (1/z_near - 1/z_far)`` pixels wide), grazing incidence (dropped
    with a probability rising linearly from ``grazing_start_deg`` to 1 at ``grazing_end_deg``;
-   the angle between the surface normal and the pixel's ray) and a small random dropout.
+   the angle between the surface normal and the pixel's ray; normals estimated across a depth
+   edge are steep, so the pixels beside silhouettes are lost too) and a small random dropout.
 2. Lateral jitter: the image, its missing returns included, is resampled (nearest pixel, so
    foreground and background are never mixed into flying pixels) at a smooth random shift field,
    Gaussian with ``jitter_px`` per axis and low-passed by a Gaussian of ``jitter_smoothing_px``
@@ -72,8 +73,10 @@ class StructuredLightConfig:
     dropout: float = 0.005
     # Working range, m: depth outside reads 0 (Khoshelham & Elberink 2012 measure 0.5-5 m).
     range_m: tuple[float, float] = (0.5, 5.0)
-    # Gaussian smoothing of the ideal depth for the incidence angle, px (the ideal depth needs
-    # little; 1 px keeps the spurious grazing band at silhouettes to about 2 px).
+    # Gaussian smoothing of the ideal depth for the incidence angle, px. Normals smoothed across
+    # a depth discontinuity tilt towards 90 deg, so the 1-3 px beside every silhouette are mostly
+    # dropped: a stand-in (not calibrated) for the block matcher failing where its window
+    # straddles two depths; 1 px keeps that band narrow, the ideal depth needs no more.
     normal_sigma_px: float = 1.0
 
     def __post_init__(self) -> None:
