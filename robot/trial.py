@@ -83,12 +83,17 @@ def feasible_pose(
     return candidate.T_cam_grasp, first
 
 
+SENSOR_STREAM = 0x5E50  # keys the sensor's random stream apart from others seeded alike
+
+
 def observe(scene: Scene, noise_seed: int | None) -> np.ndarray:
     """(480, 640) float32 head-camera depth in metres (0 = no return): ideal, or through the
-    structured-light sensor model (``robot.sensor``) with randomness from ``noise_seed``."""
+    structured-light sensor model (``robot.sensor``) with randomness from ``noise_seed`` (its
+    own stream: a trial seeds segmentation and proposals with the same number)."""
     depth = scene.head_depth()
     if noise_seed is not None:
-        depth = structured_light_depth(depth, scene.K, np.random.default_rng(noise_seed))
+        rng = np.random.default_rng((SENSOR_STREAM, noise_seed))
+        depth = structured_light_depth(depth, scene.K, rng)
     return depth
 
 
