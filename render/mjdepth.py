@@ -48,17 +48,38 @@ except Exception as err:  # AttributeError, ImportError, OSError depending on wh
     raise _unavailable(err) from err
 
 
+# GL contexts of closed renderers, (pid, width, height) -> context, for the next renderer of
+# that size in this process: llvmpipe compiles its shader variants per context, ~30 ms on a new
+# context's first frame, and data generation opens a renderer per shard.
+_idle_contexts: dict[tuple[int, int, int], mujoco.GLContext] = {}
+
+
 def _gl_context(width: int, height: int) -> mujoco.GLContext:
+    """An idle context of this size from this process, else a new one."""
+    idle = _idle_contexts.pop((os.getpid(), width, height), None)
+    if idle is not None:
+        return idle
     try:
         return mujoco.GLContext(width, height)
     except Exception as err:  # the back ends raise a zoo of types (EGLError, RuntimeError, ...)
         raise _unavailable(err) from err
 
 
+def _release_gl_context(gl: mujoco.GLContext, width: int, height: int) -> None:
+    """Keep a closed renderer's context for the next one of its size (one a size), else free it."""
+    key = (os.getpid(), width, height)
+    if key in _idle_contexts:
+        gl.free()
+    else:
+        _idle_contexts[key] = gl
+
+
 class OffscreenRenderer:
     """Depth images of one model's cameras at a fixed size ``height x width``.
 
     Not thread-safe; one per process (the OpenGL context is bound to the creating thread).
+    A closed renderer's context is kept for the next renderer of its size (never two live
+    renderers in one context).
     """
 
     def __init__(self, model: mujoco.MjModel, width: int, height: int) -> None:
@@ -134,7 +155,7 @@ class OffscreenRenderer:
             self._gl.make_current()
             self._con.free()
             self._con = None
-            self._gl.free()
+            _release_gl_context(self._gl, self.width, self.height)
 
     def __enter__(self) -> OffscreenRenderer:
         return self
