@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from shapely.geometry import Polygon
 
 import render.objects.procedural as procedural
 from render.objects import (
@@ -131,21 +132,20 @@ def test_make_procedural_rejects_bad_arguments():
         make_procedural("can", 0, 0, point_spacing=0.0)
 
 
-def test_can_volume_matches_the_cylinder_formula():
-    rims = []
+def test_can_volume_matches_pappus_on_its_profile():
+    """Pappus: a body of revolution has volume 2 pi A r_c (A, r_c: area and centroid radius of
+    its profile). The mesh's rings are inscribed polygons of n = 2 pi r / spacing sides, whose
+    area is 1 - (2 pi / n)^2 / 6 of the circle's: 0.3 % for the smallest ring (r = 2 cm at
+    3.5 mm), so 0.5 % bounds the difference."""
     for instance in range(8):
         obj = built("can", instance)
-        p = obj.params
-        expected = np.pi * p["radius"] ** 2 * p["height"]
-        # the recessed top and bottom of a rimmed can (rim depth <= 2.5 mm) take up to ~11%
-        expected -= 2.0 * np.pi * (p["radius"] - p["rim_width"]) ** 2 * p["rim_depth"]
-        assert obj.mesh.volume == pytest.approx(expected, rel=0.015)
-        rims.append(p["rim"])
-        if not p["rim"]:
-            np.testing.assert_allclose(
-                obj.mesh.extents, [2 * p["radius"]] * 2 + [p["height"]], rtol=2e-3
-            )
-    assert any(rims) and not all(rims)  # both variants were checked
+        profile = procedural.can_profile(obj.params)
+        section = Polygon(profile)
+        expected = 2.0 * np.pi * section.area * section.centroid.x
+        assert obj.mesh.volume == pytest.approx(expected, rel=0.005)
+        # every can has a neck taper or beads, and rims: never a plain cylinder
+        assert obj.params["neck_height"] > 0.0 or obj.params["bead_heights"]
+        assert obj.mesh.volume < 0.99 * np.pi * obj.params["radius"] ** 2 * obj.params["height"]
 
 
 def test_tape_volume_matches_the_annulus_formula():
@@ -156,14 +156,29 @@ def test_tape_volume_matches_the_annulus_formula():
 
 
 def test_box_matches_its_dimensions_and_can_be_grasped_from_above():
-    for instance in range(6):
+    """Volume against the solids' formulas: the body is a frustum of similar cross-sections
+    (scale 1 at the base to `taper` at its top), volume A_base h (1 + t + t^2) / 3, and the lid a
+    prism on it. The mesh's outlines are the resampled shapely outlines (rounded corners as
+    chords of 15-degree arcs, which resampling keeps within 0.1 % of the area)."""
+    lids = tapers = 0
+    for instance in range(8):
         obj = built("box", instance)
         p = obj.params
         np.testing.assert_allclose(
             obj.mesh.extents, [p["size_x"], p["size_y"], p["size_z"]], atol=1e-9
         )
-        assert obj.mesh.volume == pytest.approx(p["size_x"] * p["size_y"] * p["size_z"], rel=1e-9)
-        assert any(g.kind == "top" for g in obj.grasps)
+        t, grow, corner = p["taper"], p["lid_overhang"], p["corner"]
+        base = procedural.box_outline(p["base_x"], p["base_y"], corner / t, p["rounded"]).area
+        body = base * (p["size_z"] - p["lid_height"]) * (1.0 + t + t * t) / 3.0
+        lid = procedural.box_outline(
+            t * p["base_x"] + 2 * grow, t * p["base_y"] + 2 * grow, corner + grow, p["rounded"]
+        ).area
+        assert obj.mesh.volume == pytest.approx(body + lid * p["lid_height"], rel=1e-3)
+        assert obj.mesh.volume < 0.99 * p["size_x"] * p["size_y"] * p["size_z"]  # never a cuboid
+        assert any(g.kind == "top" and g.width <= MAX_GRASP_WIDTH for g in obj.grasps)
+        lids += p["lid_height"] > 0.0
+        tapers += t < 1.0
+    assert 0 < lids < 8 and 0 < tapers < 8  # both variants of each feature were checked
 
 
 def test_mesh_vertices_are_spread_evenly():
@@ -350,7 +365,12 @@ def test_bowl_top_grasp_pinches_the_rim_wall():
 
 
 def test_grasps_at_scale_matches_the_scaled_box():
-    obj = built("box", 1)
+    # a straight box (no taper, no lid): grasps at its centre span its whole extent
+    obj = next(
+        built("box", i)
+        for i in range(10)
+        if built("box", i).params["taper"] == 1.0 and built("box", i).params["lid_height"] == 0.0
+    )
     scale = np.array([1.3, 0.8, 1.5])
     scaled = grasps_at_scale(obj.grasps, scale)
     assert len(scaled) == len(obj.grasps)

@@ -444,35 +444,61 @@ def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
 
 
 def _can_params(rng: np.random.Generator) -> Params:
-    rim = bool(rng.random() < 0.6)
+    """A can's profile: a chamfered foot around a recessed bottom, beads (V grooves) and a neck
+    taper (at least one of the two), and a raised top rim around a recessed lid, all several
+    millimetres, so that no two cans are equal up to per-axis scale
+    (render.objects.similarity)."""
+    radius = _uniform(rng, 0.028, 0.052)
+    height = _uniform(rng, 0.05, 0.16)
+    neck = bool(rng.random() < 0.6)
+    beads = int(rng.integers(0 if neck else 1, 4))
+    chamfer, top_chamfer = _uniform(rng, 0.002, 0.004), _uniform(rng, 0.0015, 0.003)
+    neck_height = min(0.25 * height, _uniform(rng, 0.008, 0.018)) if neck else 0.0
+    half_width = _uniform(rng, 0.003, 0.005)
+    # bead centres between fractions low and high of the straight wall, 2 mm clear of its ends
+    # and of each other (fewer beads where the wall is too short)
+    low, high = _uniform(rng, 0.15, 0.45), _uniform(rng, 0.55, 0.85)
+    z0 = chamfer + half_width + 0.002
+    z1 = height - max(neck_height, top_chamfer) - half_width - 0.002
+    spread = (high - low) * (z1 - z0)
+    while beads > 1 and spread / (beads - 1) < 2.0 * half_width + 0.002:
+        beads -= 1
+    if beads == 1:
+        low = high = 0.5 * (low + high)
     return {
-        "radius": _uniform(rng, 0.028, 0.052),
-        "height": _uniform(rng, 0.045, 0.16),
-        "rim": rim,
-        "rim_width": _uniform(rng, 0.002, 0.0035) if rim else 0.0,
-        "rim_depth": _uniform(rng, 0.0015, 0.0025) if rim else 0.0,
-        "rim_chamfer": 0.0015 if rim else 0.0,
+        "radius": radius,
+        "height": height,
+        "foot_chamfer": chamfer,
+        "rim_width": chamfer + _uniform(rng, 0.002, 0.004),
+        "bottom_recess": _uniform(rng, 0.002, 0.004),
+        "top_recess": _uniform(rng, 0.003, 0.006),
+        "top_chamfer": top_chamfer,
+        "neck_radius": radius * _uniform(rng, 0.78, 0.9) if neck else radius,
+        "neck_height": neck_height,
+        "bead_heights": (z0 + (z1 - z0) * np.linspace(low, high, beads)).tolist(),
+        "bead_depth": _uniform(rng, 0.002, 0.004),
+        "bead_half_width": half_width,
     }
 
 
+def can_profile(p: Params) -> np.ndarray:
+    """(M, 2) outer (r, z) profile of a can, axis to axis counter-clockwise (metres)."""
+    r, h, rt = p["radius"], p["height"], p["neck_radius"]
+    w, c, ct = p["rim_width"], p["foot_chamfer"], p["top_chamfer"]
+    half, depth = p["bead_half_width"], p["bead_depth"]
+    profile = [(0.0, p["bottom_recess"]), (r - w, p["bottom_recess"]), (r - w, 0.0)]
+    profile += [(r - c, 0.0), (r, c)]
+    for z in p["bead_heights"]:
+        profile += [(r, z - half), (r - depth, z), (r, z + half)]
+    if p["neck_height"] > 0.0:
+        profile.append((r, h - p["neck_height"]))
+    profile += [(rt, h - ct), (rt - ct, h), (rt - w, h), (rt - w, h - p["top_recess"])]
+    profile.append((0.0, h - p["top_recess"]))
+    return np.array(profile, dtype=np.float64)
+
+
 def _can_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
-    r, h = p["radius"], p["height"]
-    if not p["rim"]:
-        return _cylinder(r, 0.0, h, spacing)
-    ri, d, c = r - p["rim_width"], p["rim_depth"], p["rim_chamfer"]
-    profile = [
-        (0, d),
-        (ri, d),
-        (ri, 0),
-        (r - c, 0),
-        (r, c),
-        (r, h - c),
-        (r - c, h),
-        (ri, h),
-        (ri, h - d),
-        (0, h - d),
-    ]
-    return revolve(np.array(profile, dtype=np.float64), spacing)
+    return revolve(can_profile(p), spacing)
 
 
 def _tapered_outer(
@@ -629,19 +655,64 @@ def _fruit_params(rng: np.random.Generator) -> Params:
 
 
 def _box_params(rng: np.random.Generator) -> Params:
+    """A box: a rectangular base with chamfered or rounded vertical edges, an optional taper to
+    the top and an optional overhanging lid, all of varied relative size, so no two boxes are
+    equal up to per-axis scale (render.objects.similarity). `size_*` are the bounding box."""
     small = _uniform(rng, 0.025, 0.08)
     middle = _uniform(rng, max(small, 0.05), 0.16)
     large = _uniform(rng, max(middle, 0.08), 0.22)
     dims = np.array([small, middle, large])[rng.permutation(3)]
-    if min(dims[0], dims[1]) > _TOP_GRASPABLE:  # lying flat and too wide: stand it up instead
+    lid = bool(rng.random() < 0.5)
+    overhang = _uniform(rng, 0.004, 0.008) if lid else 0.0
+    if min(dims[0], dims[1]) + 2.0 * overhang > _TOP_GRASPABLE:  # too wide from above: stand up
         lower = int(np.argmin(dims[:2]))
         dims[lower], dims[2] = dims[2], dims[lower]
-    return {"size_x": float(dims[0]), "size_y": float(dims[1]), "size_z": float(dims[2])}
+    taper = _uniform(rng, 0.7, 0.9) if rng.random() < 0.5 else 1.0
+    base_x, base_y, height = (float(d) for d in dims)
+    return {
+        "size_x": max(base_x, taper * base_x + 2.0 * overhang),
+        "size_y": max(base_y, taper * base_y + 2.0 * overhang),
+        "size_z": height,
+        "base_x": base_x,
+        "base_y": base_y,
+        "corner": _uniform(rng, 0.15, 0.4) * min(base_x, base_y) * taper,
+        "rounded": bool(rng.random() < 0.5),
+        "taper": taper,
+        "lid_overhang": overhang,
+        "lid_height": height * _uniform(rng, 0.12, 0.3) if lid else 0.0,
+    }
+
+
+def box_outline(size_x: float, size_y: float, corner: float, rounded: bool) -> Polygon:
+    """A centred size_x x size_y rectangle (metres) with its corners cut `corner` deep: chamfered
+    (45 degrees) or rounded (radius `corner`)."""
+    if rounded:
+        inner = box(
+            -size_x / 2 + corner, -size_y / 2 + corner, size_x / 2 - corner, size_y / 2 - corner
+        )
+        return inner.buffer(corner, quad_segs=6)
+    x, y = size_x / 2.0, size_y / 2.0
+    return Polygon(
+        [(x - corner, -y), (x, corner - y), (x, y - corner), (x - corner, y),
+         (corner - x, y), (-x, y - corner), (-x, corner - y), (corner - x, -y)]
+    )  # fmt: skip
 
 
 def _box_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
-    sx, sy = p["size_x"], p["size_y"]
-    return extrude(box(-sx / 2.0, -sy / 2.0, sx / 2.0, sy / 2.0), p["size_z"], spacing)
+    bx, by, t, corner, rounded = p["base_x"], p["base_y"], p["taper"], p["corner"], p["rounded"]
+    body_top = p["size_z"] - p["lid_height"]
+    body = extrude(box_outline(bx, by, corner / t, rounded), body_top, spacing)
+    shrink = 1.0 - (1.0 - t) * body.vertices[:, 2] / body_top  # linear taper to t at the top
+    body = trimesh.Trimesh(
+        body.vertices * np.column_stack([shrink, shrink, np.ones_like(shrink)]), body.faces
+    )
+    if p["lid_height"] == 0.0:
+        return body
+    grow = p["lid_overhang"]
+    outline = box_outline(t * bx + 2.0 * grow, t * by + 2.0 * grow, corner + grow, rounded)
+    lid = extrude(outline, p["lid_height"], spacing)
+    lid.apply_translation([0.0, 0.0, body_top])  # on the body's top face: an exact union
+    return _union([body, lid])
 
 
 def _clamp_params(rng: np.random.Generator) -> Params:
