@@ -445,6 +445,51 @@ def antipodal_quality(
     return quality
 
 
+def hand_score(fit: HandFit, antipodality: np.ndarray, hand: HandModel = HAND) -> np.ndarray:
+    """(C,) the antipodal baseline's score of fitted hands: ``a * (0.5 + 0.25 g + 0.25 f)``, with
+    ``antipodality`` a (C,) from :func:`antipodal_quality`, g the fraction of the finger length the
+    object fills, f = ``1 - width / max_opening`` (room in the hand). In [0, 1]."""
+    fill = np.clip(fit.grip / hand.finger_length, 0.0, 1.0)
+    room = 1.0 - np.nan_to_num(fit.widths, nan=hand.max_opening) / hand.max_opening
+    return antipodality * (0.5 + 0.25 * fill + 0.25 * room)
+
+
+def pose_quality(
+    points: np.ndarray,
+    normals: np.ndarray,
+    plane: np.ndarray,
+    poses: np.ndarray,
+    *,
+    friction_cone_deg: float = FRICTION_CONE_DEG,
+    hand: HandModel = HAND,
+    check_voxel: float = CHECK_VOXEL_M,
+) -> tuple[np.ndarray, HandFit]:
+    """The antipodal baseline's score of given grasp poses, wherever they came from.
+
+    Each (4, 4) camera-frame pose is fitted as the baseline re-fits its survivors (one
+    slide-back / re-centre round of :func:`fit_hand` on the cloud thinned to ``check_voxel``) and
+    scored by :func:`hand_score`; a fit failing the hand's checks scores 0. A pose the baseline
+    itself returned scores what the baseline gave it (the fit of a fitted pose moves it by float32
+    rounding only).
+
+    Args:
+        points: (N, 3) camera-frame object points, metres. normals: (N, 3) their unit normals.
+        plane: (4,) table plane. poses: (C, 4, 4) camera-frame grasp poses.
+
+    Returns:
+        ((C,) scores in [0, 1], the :class:`HandFit` of the poses, its ``poses`` the fitted ones).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    fine = voxel_thin(points, check_voxel)
+    fit = fit_hand(points[fine], poses, plane, hand, rounds=1)
+    if len(poses) == 0 or len(fine) == 0:
+        return np.zeros(len(poses)), fit
+    quality = antipodal_quality(fit, normals[fine], friction_cone_deg, CONTACT_TOLERANCE_M)
+    return np.where(fit.valid, hand_score(fit, quality, hand), 0.0), fit
+
+
 def antipodal_grasps(
     points: np.ndarray,
     normals: np.ndarray,
@@ -510,10 +555,7 @@ def antipodal_grasps(
     for index, fit in fit_two_pass(
         cloud, points[fine], poses, plane, hand, lambda fit: antipodal(fit) > 0
     ):
-        quality = antipodal(fit, normals[fine])
-        fill = np.clip(fit.grip / hand.finger_length, 0.0, 1.0)
-        room = 1.0 - np.nan_to_num(fit.widths, nan=hand.max_opening) / hand.max_opening
-        score = quality * (0.5 + 0.25 * fill + 0.25 * room)
+        score = hand_score(fit, antipodal(fit, normals[fine]), hand)
         for k in np.flatnonzero(fit.valid & (score > 0)):
             kind = kinds[index[k]]
             out.append(Candidate(fit.poses[k], float(fit.widths[k]), float(score[k]), kind))

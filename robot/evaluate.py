@@ -53,6 +53,11 @@ def parser() -> argparse.ArgumentParser:
             s.add_argument("--objects", default=None, help="class names or PATH:CLASS items")
             s.add_argument("--video", default=None, help="a GIF of the first trial")
             s.add_argument(
+                "--log-candidates",
+                action="store_true",
+                help="write every trial's candidate sets to OUT/candidates-<method>.jsonl",
+            )
+            s.add_argument(
                 "--view",
                 action="store_true",
                 help="then replay the recorded trials in a 3D view in the browser",
@@ -98,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             args.model,
             args.objects,
             Path(args.video) if args.video else None,
+            args.log_candidates,
         )
         print(format_table(summary, args.method))
         print(f"failures: {summary['failures']}; trials per minute: {summary['trials_per_min']}")

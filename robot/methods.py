@@ -7,8 +7,9 @@ Every method maps one observation (head-camera depth, intrinsics, the segmentati
   (:class:`dgcmjax.experience.proposer.GraspProposer`; a cluster's score is its summed score).
 - ``antipodal``: the GPD-like baseline (:func:`robot.baselines.antipodal_grasps`), clustered.
 - ``heightmap``: the HAF-like baseline (:func:`robot.baselines.heightmap_grasps`).
-- ``fused``: ``antipodal`` rescored with DGCM-Net's experience by the paper's rule
-  (:func:`dgcmjax.experience.clustering.fuse_scores`).
+- ``fused``: both sets ranked on one scale, the baseline's geometric score of each pose averaged
+  with DGCM-Net's experience near it (:func:`robot.fusion.fuse_union`; the paper's rule,
+  :func:`dgcmjax.experience.clustering.fuse_scores`, rescored only the baseline's).
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dgcmjax.experience.clustering import fuse_scores
 from render.preprocess import surface_normals
 from robot.baselines import Candidate, antipodal_grasps, heightmap_grasps
+from robot.fusion import fuse_union
 from robot.levelling import levelled
 from robot.segmentation import Segmentation
 
@@ -44,12 +45,16 @@ class Proposals:
         candidates: camera-frame grasps, best first.
         nearest_distance: ||f_i - f_e|| of the nearest experience (inf when none / not used).
         timings_ms: milliseconds per stage.
+        source: the method whose candidates these are (the incremental method switches).
+        sets: the candidate sets a combining method ranked, by method name (``fused``'s
+            ``antipodal`` and ``dgcm``), each best first; empty for a single method.
     """
 
     candidates: list[Candidate]
     nearest_distance: float = float("inf")
     timings_ms: dict[str, float] = field(default_factory=dict)
-    source: str = ""  # the method whose candidates these are (the incremental method switches)
+    source: str = ""
+    sets: dict[str, list[Candidate]] = field(default_factory=dict)
 
 
 def object_normals(observation: Observation) -> np.ndarray:
@@ -110,7 +115,8 @@ class HeightmapMethod:
 
 
 class FusedMethod:
-    """``antipodal`` candidates rescored by DGCM-Net's proposals (GPD + DGCM-Net)."""
+    """Both methods' candidates ranked on one scale: the baseline's geometric score of each pose
+    averaged with DGCM-Net's experience near it (:func:`robot.fusion.fuse_union`)."""
 
     name = "fused"
 
@@ -121,27 +127,16 @@ class FusedMethod:
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
         base = self.antipodal.propose(observation, rng)
         experience = self.dgcm.propose(observation, rng)
-        raw = self.dgcm.last.proposals
-        if not base.candidates:
-            return Proposals([], experience.nearest_distance, experience.timings_ms, "fused")
-        scores = fuse_scores(
-            [c.T_cam_grasp for c in base.candidates],
-            [c.score for c in base.candidates],
-            [p.T_cam_grasp for p in raw],
-            [p.score for p in raw],
+        seg = observation.segmentation
+        fused = fuse_union(
+            base.candidates,
+            experience.candidates,
+            seg.points,
+            object_normals(observation),
+            seg.plane,
         )
-        order = np.argsort(-scores, kind="stable")
-        fused = [
-            Candidate(
-                base.candidates[k].T_cam_grasp,
-                base.candidates[k].width,
-                float(scores[k]),
-                kind=f"fused-{base.candidates[k].kind}",
-                support=base.candidates[k].support,
-            )
-            for k in order
-        ]
-        return Proposals(fused, experience.nearest_distance, experience.timings_ms, "fused")
+        sets = {"antipodal": base.candidates, "dgcm": experience.candidates}
+        return Proposals(fused, experience.nearest_distance, experience.timings_ms, "fused", sets)
 
 
 class IncrementalMethod:

@@ -126,15 +126,30 @@ def fuse_scores(
     s = np.asarray(candidate_scores, dtype=np.float64)
     span = s.max() - s.min() if len(s) else 0.0
     normalised = (s - s.min()) / span if span > 0 else np.ones_like(s)
-    experience = np.zeros_like(s)
-    for k, pose in enumerate(candidate_poses):
+    experience = experience_support(
+        candidate_poses, experience_poses, experience_scores, translation_m, rotation_deg
+    )
+    return (normalised + experience) / 2
+
+
+def experience_support(
+    poses: Sequence[np.ndarray],
+    experience_poses: Sequence[np.ndarray],
+    experience_scores: Sequence[float],
+    translation_m: float = CLUSTER_TRANSLATION_M,
+    rotation_deg: float = CLUSTER_ROTATION_DEG,
+) -> np.ndarray:
+    """(N,) the paper's experience term of N grasp poses: the mean score of the experience's
+    proposals within 5 cm and 15 degrees of each (0 when none is)."""
+    support = np.zeros(len(poses))
+    for k, pose in enumerate(poses):
         near = [
             score
             for other, score in zip(experience_poses, experience_scores, strict=True)
             if is_near(pose, other, translation_m, rotation_deg)
         ]
-        experience[k] = np.mean(near) if near else 0.0
-    return (normalised + experience) / 2
+        support[k] = np.mean(near) if near else 0.0
+    return support
 
 
 def grasp_error(predicted: np.ndarray, truth: np.ndarray) -> tuple[float, float]:

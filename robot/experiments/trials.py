@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from robot.experiments.candidate_log import CandidateLog
 from robot.experiments.prior_experience import load_model_and_store
 from robot.experiments.records import RecordLog, protocol_objects, stage_medians, success_table
 from robot.experiments.video import write_gif
@@ -54,13 +55,20 @@ def run_trials(
     model_path: str | None = None,
     objects: str | None = None,
     video: Path | None = None,
+    log_candidates: bool = False,
 ) -> dict:
-    """The trial protocol for one method; returns the JSON summary (see evaluate.py)."""
+    """The trial protocol for one method; returns the JSON summary (see evaluate.py). With
+    ``log_candidates``, every trial's candidate sets go to ``OUT/candidates-<method>.jsonl``
+    (:mod:`robot.experiments.candidate_log`)."""
     out = Path(out)
     spec = objects or config.objects
     targets = protocol_objects(spec, config.target_instances, config.library_seed)
     model, store = load_model_and_store(config, method_name, model_path, out)
     method = make_method(method_name, model, store)
+    if log_candidates:
+        method = CandidateLog(
+            method, out / f"candidates-{method_name}.jsonl", config.max_candidates
+        )
     log = RecordLog(out / f"trials-{method_name}.jsonl")
     frames: list[np.ndarray] = []
     started, ran = time.perf_counter(), 0
@@ -74,6 +82,8 @@ def run_trials(
         if not pending:
             continue
         scene = Scene(obj)
+        if log_candidates:
+            method.scene = scene
         for pose in pending:
             film = video is not None and not frames
             phases: dict[str, list[float]] = {}
@@ -94,6 +104,8 @@ def run_trials(
                 observer=observer,
             )
             log.append(record, replay_fields(scene, record, phases))
+            if log_candidates:
+                method.write(record)
             ran += 1
             bar.update(1)
             bar.set_postfix(
