@@ -23,18 +23,43 @@ def handle_visible(view, crop_size: int) -> bool:
     )
 
 
+def handle_views(
+    mug, seed: int, needed: int, config: ml_collections.ConfigDict, crop_size: int
+) -> tuple[list, int]:
+    """(the first ``needed`` or more handle-visible views of ``mug``, how many views were taken):
+    ``config.semantic_views_per_mug`` views, doubled until enough show the handle or
+    ``config.semantic_max_views_per_mug`` is reached (the sensor model loses most handles).
+
+    Raises:
+        ValueError: fewer than ``needed`` handle-visible views at the most views allowed.
+    """
+    views = config.semantic_views_per_mug
+    while True:
+        rows = table_views([mug], views, seed, "handle", config.depth_noise)[0]
+        visible = [v for v in rows if handle_visible(v, crop_size)]
+        if len(visible) >= needed:
+            return visible, len(rows)
+        if views >= config.semantic_max_views_per_mug:
+            raise ValueError(
+                f"{mug.object_id} shows its handle in {len(visible)} of {len(rows)} views, "
+                f"fewer than the {needed} experiences + queries asked for: raise "
+                "--config.semantic_max_views_per_mug or lower --config.semantic_queries_per_mug"
+            )
+        views = min(2 * views, config.semantic_max_views_per_mug)
+
+
 def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     """Handle grasps of mugs as the only experiences: how often DGCM-Net's best grasp on an
     unseen mug lands on its handle: ``on_handle_position``, its centre within 3 cm of the handle
     annotation's; ``on_handle``, its approach also within 15 degrees of the annotation's.
 
-    Each mug of ``config.target_instances`` is viewed ``config.semantic_views_per_mug`` times;
-    views whose handle is turned away from the camera are left out (counted); of the rest, the
-    first ``config.semantic_experiences_per_mug`` are its experiences and the next
-    ``config.semantic_queries_per_mug`` its queries, matched against the other mugs' experiences.
+    Each mug of ``config.target_instances`` is viewed until it has shown its handle
+    (:func:`handle_views`; views whose handle is turned away are left out, counted) in
+    ``config.semantic_experiences_per_mug`` views, its experiences, plus
+    ``config.semantic_queries_per_mug``, its queries, matched against the other mugs' experiences.
 
     Raises:
-        ValueError: a mug shows its handle in too few views (the message says how many).
+        ValueError: a mug shows its handle in too few views (the message says what to change).
     """
     from dgcmjax.experience.offline import evaluate
     from dgcmjax.network.loading import load_model
@@ -42,19 +67,12 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     n, queries = config.semantic_experiences_per_mug, config.semantic_queries_per_mug
     model = load_model(model_path)
     mugs = protocol_objects("mug", config.target_instances, config.library_seed)
-    per_object = table_views(
-        mugs, config.semantic_views_per_mug, config.seed, "handle", config.depth_noise
-    )
     S = model.config.crop_size
-    visible = [[v for v in rows if handle_visible(v, S)] for rows in per_object]
-    for mug, rows in zip(mugs, visible, strict=True):
-        if len(rows) < n + queries:
-            raise ValueError(
-                f"{mug.object_id} shows its handle in {len(rows)} of "
-                f"{config.semantic_views_per_mug} views, fewer than the {n} experiences + "
-                f"{queries} queries asked for: raise --config.semantic_views_per_mug"
-            )
-    hidden = sum(len(a) - len(b) for a, b in zip(per_object, visible, strict=True))
+    found = [
+        handle_views(m, config.seed + 7919 * k, n + queries, config, S) for k, m in enumerate(mugs)
+    ]
+    visible = [rows for rows, _ in found]
+    hidden = sum(taken - len(rows) for rows, taken in found)
     unused = sum(len(rows) - n - queries for rows in visible)
     used = [rows[: n + queries] for rows in visible]
     accuracy, records = evaluate(model, used, n, "other-instances")
@@ -70,4 +88,6 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
         "views_with_handle_hidden": hidden,
         "views_with_handle_visible_unused": unused,
         "experiences_per_mug": n,
+        "views_per_mug": [taken for _, taken in found],
+        "depth_noise": bool(config.depth_noise),
     }
