@@ -93,7 +93,14 @@ class OffscreenRenderer:
         self.width, self.height = int(width), int(height)
         self._gl = _gl_context(self.width, self.height)
         self._gl.make_current()
-        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        # Depth through flat id colours draws no lighting, so no shadow map: MuJoCo sizes it
+        # from the model (4096^2 by default, ~60 ms of llvmpipe's time a context here).
+        shadow_size = model.vis.quality.shadowsize
+        model.vis.quality.shadowsize = 0
+        try:
+            self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        finally:
+            model.vis.quality.shadowsize = shadow_size
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=max(100, 2 * model.ngeom))
