@@ -8,8 +8,8 @@ return) into what such a sensor returns, in this order:
    ``baseline_m`` along the camera's +x axis, so background beside the left edge of anything in
    front is unlit: a band ``b f (1/z_near - 1/z_far)`` pixels wide), grazing incidence (dropped
    with a probability rising linearly from ``grazing_start_deg`` to 1 at ``grazing_end_deg``;
-   the angle between the surface normal and the pixel's ray; normals estimated across a depth
-   edge are steep, so the pixels beside silhouettes are lost too) and a small random dropout.
+   the angle between the surface normal and the pixel's ray, from one-sided depth slopes so that
+   a pixel beside a silhouette keeps its own surface's angle) and a small random dropout.
 2. Lateral jitter: the image, its missing returns included, is resampled (nearest pixel, so
    foreground and background are never mixed into flying pixels) at a smooth random shift field,
    Gaussian with ``jitter_px`` per axis and low-passed by a Gaussian of ``jitter_smoothing_px``
@@ -35,7 +35,6 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, gaussian_filter1d
 
 from render.camera import pixel_rays
-from render.preprocess import surface_normals
 
 
 @dataclass(frozen=True)
@@ -73,11 +72,6 @@ class StructuredLightConfig:
     dropout: float = 0.005
     # Working range, m: depth outside reads 0 (Khoshelham & Elberink 2012 measure 0.5-5 m).
     range_m: tuple[float, float] = (0.5, 5.0)
-    # Gaussian smoothing of the ideal depth for the incidence angle, px. Normals smoothed across
-    # a depth discontinuity tilt towards 90 deg, so the 1-3 px beside every silhouette are mostly
-    # dropped: a stand-in (not calibrated) for the block matcher failing where its window
-    # straddles two depths; 1 px keeps that band narrow, the ideal depth needs no more.
-    normal_sigma_px: float = 1.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -93,7 +87,6 @@ class StructuredLightConfig:
             < self.grazing_end_deg
             <= 90,
             "need 0 < range_m[0] < range_m[1]": 0 < self.range_m[0] < self.range_m[1],
-            "normal_sigma_px must be > 0": self.normal_sigma_px > 0,
         }
         for message, ok in checks.items():
             if not ok:
@@ -119,14 +112,37 @@ def quantisation_step(z: np.ndarray, focal_px: float, config: StructuredLightCon
     )
 
 
-def incidence_angle(depth: np.ndarray, K: np.ndarray, sigma_px: float) -> np.ndarray:
-    """(H, W) float64 angle (rad) between each pixel's surface normal (from the depth,
-    ``render.preprocess.surface_normals``) and its viewing ray; 0 where depth is 0."""
-    n = surface_normals(depth, depth > 0, K, sigma_px)
-    rays = pixel_rays(K, *depth.shape)
-    x, y = rays[..., 0], rays[..., 1]
-    cos = -(n[..., 0] * x + n[..., 1] * y + n[..., 2]) / np.sqrt(x**2 + y**2 + 1.0)
-    return np.where(depth > 0, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+def one_sided_slope(depth: np.ndarray, axis: int) -> np.ndarray:
+    """(H, W) float64 depth change a pixel (m / px) along ``axis``: of the two one-sided
+    differences to neighbours with a return, the smaller in magnitude (0 where neither has one),
+    so that a pixel beside a depth edge takes its own surface's slope, not the jump's."""
+    z = np.asarray(depth, dtype=np.float64)
+    pad = [(1, 1) if a == axis else (0, 0) for a in range(2)]
+    padded = np.pad(z, pad)
+    n = z.shape[axis]
+    before = np.take(padded, np.arange(0, n), axis=axis)
+    after = np.take(padded, np.arange(2, n + 2), axis=axis)
+    forward = np.where(after > 0, after - z, np.inf)
+    backward = np.where(before > 0, z - before, np.inf)
+    slope = np.where(np.abs(forward) <= np.abs(backward), forward, backward)
+    return np.where(np.isfinite(slope), slope, 0.0)
+
+
+def incidence_angle(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) float64 angle (rad) between each pixel's surface normal and its viewing ray; 0 where
+    depth is 0. With ``P(u, v) = z ray(u, v)``: ``n = dP/du x dP/dv``, ``dP/du = z_u ray +
+    z (1/fx, 0, 0)``, ``dP/dv = z_v ray + z (0, 1/fy, 0)``, slopes from :func:`one_sided_slope`
+    (edge-aware: the pixels beside a silhouette keep their surface's angle)."""
+    z = np.asarray(depth, dtype=np.float64)
+    rays = pixel_rays(K, *z.shape)
+    du = one_sided_slope(z, 1)[..., None] * rays
+    dv = one_sided_slope(z, 0)[..., None] * rays
+    du[..., 0] += z / K[0, 0]
+    dv[..., 1] += z / K[1, 1]
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=-1) * np.linalg.norm(rays, axis=-1)
+    cos = np.abs(np.sum(n * rays, axis=-1)) / np.where(norm > 0, norm, 1.0)
+    return np.where(z > 0, np.arccos(np.clip(cos, 0.0, 1.0)), 0.0)
 
 
 def projector_shadow(depth: np.ndarray, baseline_focal: float) -> np.ndarray:
@@ -187,7 +203,7 @@ def structured_light_depth(
     z, K = _checked(depth, K)
     baseline_focal = config.baseline_m * K[0, 0]
     valid = z > 0
-    theta = incidence_angle(z.astype(np.float32), K, config.normal_sigma_px)
+    theta = incidence_angle(z, K)
     drop = np.full(z.shape, config.dropout)
     if config.grazing:
         start, end = math.radians(config.grazing_start_deg), math.radians(config.grazing_end_deg)

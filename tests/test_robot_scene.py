@@ -338,8 +338,8 @@ def test_the_object_segments_through_the_sensor_model(scene):
     """The head camera's view through the structured-light model (robot/sensor.py) still gives
     the table and the can: the plane within 1 deg and 5 mm of the ideal view's (about 100k
     table pixels with 2 mm noise leave the fit far tighter), the mask overlapping the ideal
-    one by 80 % (the sensor loses the can's silhouette band, ~2 px of a ~60 px wide can, and its
-    projector shadow lies on the table, not the can)."""
+    one by 80 % (the sensor loses the can's sides where they turn away from the camera, a pixel or
+    two of a ~60 px wide can, and its projector shadow lies on the table, not the can)."""
     ideal, noisy = observe(scene, None), observe(scene, 5)
     assert 0 < np.mean(noisy == 0) - np.mean(ideal == 0) < 0.2
     reference = segment_object(ideal, scene.K, rng_seed=0)

@@ -10,7 +10,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from robot.sensor import StructuredLightConfig, shift_field, structured_light_depth
+from robot.sensor import (
+    StructuredLightConfig,
+    incidence_angle,
+    shift_field,
+    structured_light_depth,
+)
 
 F = 538.391  # the head camera's fx (robot/hsr.py), px
 B = 0.075  # Kinect v1 / Xtion baseline, m
@@ -191,6 +196,22 @@ def test_grazing_planes_lose_most_returns_near_90_deg_and_none_at_20():
             np.mean(p), abs=5 * math.sqrt(np.mean(p * (1 - p)) / p.size) + 0.03
         )
         assert (lost > 0.6) if most else (lost < 0.02)
+
+
+def test_a_silhouette_keeps_its_surfaces_incidence_and_loses_no_grazing_returns():
+    """A box face (z 0.8 m) in front of a plane (1.2 m), both facing the camera: every pixel's
+    incidence is its fronto-parallel surface's, arccos(1 / |ray|), beside the 40 cm jump too
+    (depths are constant on each surface, so the one-sided slopes are exactly 0), and grazing
+    dropout, on alone, removes nothing (the steepest ray here is 6 deg off the axis)."""
+    h, w = 48, 96
+    depth = np.full((h, w), 1.2)
+    depth[12:36, 30:70] = 0.8
+    x, y = rays(h, w)
+    expected = np.arccos(1.0 / np.sqrt(x**2 + y**2 + 1.0))
+    np.testing.assert_allclose(incidence_angle(depth, intrinsics(h, w)), expected, atol=1e-9)
+    config = replace(NONE, grazing=True)
+    out = structured_light_depth(depth, intrinsics(h, w), np.random.default_rng(0), config)
+    np.testing.assert_array_equal(out, depth.astype(np.float32))
 
 
 def test_the_whole_model_is_deterministic_keeps_zeros_and_the_range():
