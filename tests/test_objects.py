@@ -148,11 +148,13 @@ def test_can_volume_matches_pappus_on_its_profile():
         assert obj.mesh.volume < 0.99 * np.pi * obj.params["radius"] ** 2 * obj.params["height"]
 
 
-def test_tape_volume_matches_the_annulus_formula():
+def test_tape_volume_matches_pappus_on_its_section():
+    """Pappus on the roll's section (core and tape), see the can's test for the tolerance."""
     for instance in range(3):
         p = built("tape", instance).params
-        expected = np.pi * (p["outer_radius"] ** 2 - p["inner_radius"] ** 2) * p["width"]
-        assert built("tape", instance).mesh.volume == pytest.approx(expected, rel=0.02)
+        section = Polygon(procedural.tape_profile(p))
+        expected = 2.0 * np.pi * section.area * section.centroid.x
+        assert built("tape", instance).mesh.volume == pytest.approx(expected, rel=0.005)
 
 
 def test_box_matches_its_dimensions_and_can_be_grasped_from_above():

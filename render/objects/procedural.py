@@ -403,7 +403,10 @@ def _fibonacci_directions(count: int) -> np.ndarray:
 
 
 def _blob_radius(directions: np.ndarray, params: Params) -> np.ndarray:
-    """Radius of the fruit surface along unit `directions`: ellipsoid times smooth bumps."""
+    """Radius of the fruit surface along unit `directions`: ellipsoid times smooth bumps times
+    the pole factor 1 + taper P3(z) + pointedness P4(z) (z: the direction's up component; the
+    Legendre polynomials of degree 3 and 4, since degrees 1 and 2 are to first order a shift
+    and a stretch, which the canonical frame and per-axis scaling undo)."""
     a, b, c = params["semi_axes"]
     ellipsoid = 1.0 / np.sqrt(
         (directions[:, 0] / a) ** 2 + (directions[:, 1] / b) ** 2 + (directions[:, 2] / c) ** 2
@@ -417,7 +420,11 @@ def _blob_radius(directions: np.ndarray, params: Params) -> np.ndarray:
         strict=True,
     ):
         bumps += amplitude * np.cos(frequency * directions @ np.asarray(axis) + phase)
-    return ellipsoid * (1.0 + bumps)
+    up = directions[:, 2]
+    legendre_3 = 0.5 * (5.0 * up**3 - 3.0 * up)
+    legendre_4 = 0.125 * (35.0 * up**4 - 30.0 * up**2 + 3.0)
+    poles = 1.0 + params["taper"] * legendre_3 + params["pointedness"] * legendre_4
+    return ellipsoid * (1.0 + bumps) * poles
 
 
 def blob(params: Params, spacing: float) -> trimesh.Trimesh:
@@ -510,29 +517,47 @@ def _tapered_outer(
     )
 
 
-def _cup_params(rng: np.random.Generator) -> Params:
+def _cup_params(rng: np.random.Generator, spread: np.ndarray) -> Params:
+    """The taper (bottom to rim radius) and the wall's bulge (outwards, or inwards if negative,
+    at mid height, relative to the rim radius) follow the instance's `spread`."""
     top = _uniform(rng, 0.03, 0.05)
     return {
         "rim_radius": top,
-        "bottom_radius": top * _uniform(rng, 0.65, 0.9),
+        "bottom_radius": top * (0.6 + 0.3 * spread[0]),
+        "bulge": -0.06 + 0.16 * spread[1],
         "height": _uniform(rng, 0.06, 0.12),
         "wall_thickness": _uniform(rng, 0.003, 0.005),
         "bottom_thickness": _uniform(rng, 0.005, 0.009),
     }
 
 
+def cup_outer(p: Params) -> np.ndarray:
+    """Outer (r, z) profile of a cup (metres): chamfered foot, then the tapered wall bowed by
+    `bulge` times the rim radius times sin(pi u), u the fraction of the height."""
+    straight = _tapered_outer(p["bottom_radius"], p["rim_radius"], p["height"], chamfer=0.002)
+    foot, rim = straight[2], straight[3]
+    u = np.linspace(0.0, 1.0, 33)
+    wall = foot + u[:, None] * (rim - foot)
+    wall[:, 0] += p["bulge"] * p["rim_radius"] * np.sin(np.pi * u)
+    return np.vstack([straight[:2], wall])
+
+
 def _cup_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
-    outer = _tapered_outer(p["bottom_radius"], p["rim_radius"], p["height"], chamfer=0.002)
-    wall, _ = vessel_profiles(outer, p["wall_thickness"], p["bottom_thickness"])
+    wall, _ = vessel_profiles(cup_outer(p), p["wall_thickness"], p["bottom_thickness"])
     return revolve(wall, spacing)
 
 
 def _bowl_outer(p: Params) -> np.ndarray:
-    """Outer profile of a bowl: optional foot ring, then a quarter ellipse up to the rim."""
+    """Outer profile of a bowl: optional foot ring, then a quarter superellipse (exponent
+    `profile_exponent`: 2 an ellipse, below it more conical, above it boxier) up to the rim."""
     big, base, h, foot = p["rim_radius"], p["base_radius"], p["height"], p["foot_height"]
     theta = np.linspace(0.0, np.pi / 2.0, 48)
+    power = 2.0 / p["profile_exponent"]
     curve = np.column_stack(
-        [base + (big - base) * np.sin(theta), foot + (h - foot) * (1.0 - np.cos(theta))]
+        [
+            base + (big - base) * np.sin(theta) ** power,
+            foot + (h - foot) * (1.0 - np.cos(theta) ** power),
+        ]
     )
     if foot > 0.0:
         width = p["foot_width"]
@@ -542,13 +567,15 @@ def _bowl_outer(p: Params) -> np.ndarray:
     return np.vstack([start, curve])
 
 
-def _bowl_params(rng: np.random.Generator) -> Params:
+def _bowl_params(rng: np.random.Generator, spread: np.ndarray) -> Params:
+    """Base radius (relative) and profile exponent follow the instance's `spread` point."""
     big = _uniform(rng, 0.06, 0.11)
     foot = bool(rng.random() < 0.5)
     return {
         "rim_radius": big,
         "height": _uniform(rng, 0.04, min(0.075, 0.7 * big)),
-        "base_radius": big * _uniform(rng, 0.35, 0.55),
+        "base_radius": big * (0.3 + 0.3 * spread[0]),
+        "profile_exponent": 1.5 + 1.5 * spread[1],
         "wall_thickness": _uniform(rng, 0.003, 0.006),
         "bottom_thickness": _uniform(rng, 0.005, 0.008),
         "foot_height": _uniform(rng, 0.004, 0.008) if foot else 0.0,
@@ -620,33 +647,60 @@ def _jar_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
     return revolve(np.array(profile), spacing)
 
 
-def _tape_params(rng: np.random.Generator) -> Params:
-    inner = _uniform(rng, 0.018, 0.045)
-    outer = inner + _uniform(rng, 0.008, 0.025)
+def _tape_params(rng: np.random.Generator, spread: np.ndarray) -> Params:
+    """A roll of tape on a cardboard core; the ratio of the tape's inner to outer radius and the
+    core's protrusion on each side (relative to the width) follow the instance's `spread`."""
+    outer = _uniform(rng, 0.04, 0.07)
+    core = _uniform(rng, 0.0015, 0.003)
+    tape_inner = outer * (0.4 + 0.45 * spread[0])
     width = _uniform(rng, 0.012, 0.05)
+    protrusion = 0.12 * width * spread[1]
+    protrusion = protrusion if protrusion >= 0.0005 else 0.0  # below that: flush
     return {
-        "inner_radius": inner,
+        "inner_radius": tape_inner - core,  # the core's, the hole
+        "tape_inner_radius": tape_inner,
         "outer_radius": outer,
         "width": width,
+        "core_protrusion": protrusion,
         "rim_radius": outer,  # the roll's ring plays the rim for top pinch grasps
-        "wall_thickness": outer - inner,
-        "rim_height": width,
+        "wall_thickness": outer - tape_inner,
+        "rim_height": width + 2.0 * protrusion,
     }
 
 
+def tape_profile(p: Params) -> np.ndarray:
+    """(M, 2) closed (r, z) section of a tape roll, counter-clockwise: core and tape (metres)."""
+    rc, ri, ro, w, e = (
+        p["inner_radius"],
+        p["tape_inner_radius"],
+        p["outer_radius"],
+        p["width"],
+        p["core_protrusion"],
+    )
+    if e == 0.0:
+        return np.array([(rc, 0.0), (ro, 0.0), (ro, w), (rc, w)])
+    return np.array(
+        [(rc, 0.0), (ri, 0.0), (ri, e), (ro, e), (ro, e + w), (ri, e + w), (ri, w + 2 * e),
+         (rc, w + 2 * e)]
+    )  # fmt: skip
+
+
 def _tape_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
-    ri, ro, w = p["inner_radius"], p["outer_radius"], p["width"]
-    return revolve(np.array([(ri, 0.0), (ro, 0.0), (ro, w), (ri, w)]), spacing, closed=True)
+    return revolve(tape_profile(p), spacing, closed=True)
 
 
-def _fruit_params(rng: np.random.Generator) -> Params:
+def _fruit_params(rng: np.random.Generator, spread: np.ndarray) -> Params:
+    """An ellipsoid with bumps, made egg- or pear-like (`taper`) and pointed or flattened at the
+    poles (`pointedness`) along z, both following the instance's `spread`."""
     a = _uniform(rng, 0.022, 0.045)
     count = 4
     axes = rng.normal(size=(count, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     weights = rng.dirichlet(np.ones(count))
     return {
-        "semi_axes": [a, a * _uniform(rng, 0.85, 1.1), min(0.06, a * _uniform(rng, 0.8, 1.3))],
+        "semi_axes": [a, a * _uniform(rng, 0.85, 1.1), min(0.05, a * _uniform(rng, 0.8, 1.3))],
+        "taper": -0.2 + 0.4 * spread[0],
+        "pointedness": -0.1 + 0.22 * spread[1],
         "bump_amplitudes": (weights * _uniform(rng, 0.02, 0.06)).tolist(),
         "bump_frequencies": rng.uniform(1.5, 3.5, count).tolist(),
         "bump_phases": rng.uniform(0.0, 2.0 * np.pi, count).tolist(),
@@ -954,24 +1008,31 @@ def _pitcher_mesh(p: Params, spacing: float) -> trimesh.Trimesh:
     return _vessel_with_handle(p, outer, extras, cuts, spacing)
 
 
+def _unspread(
+    draw: Callable[[np.random.Generator], Params],
+) -> Callable[[np.random.Generator, np.ndarray], Params]:
+    """A parameter draw that does not use the instance's spread point."""
+    return lambda rng, _spread: draw(rng)
+
+
 @dataclass(frozen=True)
 class _ClassBuilder:
-    draw: Callable[[np.random.Generator], Params]
+    draw: Callable[[np.random.Generator, np.ndarray], Params]  # (rng, instance_spread) -> params
     build: Callable[[Params, float], trimesh.Trimesh]
     symmetry: str
 
 
 _CLASSES: dict[str, _ClassBuilder] = {
-    "bottle": _ClassBuilder(_bottle_params, _bottle_mesh, "cylindrical"),
+    "bottle": _ClassBuilder(_unspread(_bottle_params), _bottle_mesh, "cylindrical"),
     "bowl": _ClassBuilder(_bowl_params, _bowl_mesh, "cylindrical"),
-    "box": _ClassBuilder(_box_params, _box_mesh, "none"),
-    "can": _ClassBuilder(_can_params, _can_mesh, "cylindrical"),
-    "clamp": _ClassBuilder(_clamp_params, _clamp_mesh, "none"),
+    "box": _ClassBuilder(_unspread(_box_params), _box_mesh, "none"),
+    "can": _ClassBuilder(_unspread(_can_params), _can_mesh, "cylindrical"),
+    "clamp": _ClassBuilder(_unspread(_clamp_params), _clamp_mesh, "none"),
     "cup": _ClassBuilder(_cup_params, _cup_mesh, "cylindrical"),
     "fruit": _ClassBuilder(_fruit_params, blob, "none"),
-    "jar": _ClassBuilder(_jar_params, _jar_mesh, "cylindrical"),
-    "mug": _ClassBuilder(_mug_params, _mug_mesh, "none"),
-    "pitcher": _ClassBuilder(_pitcher_params, _pitcher_mesh, "none"),
+    "jar": _ClassBuilder(_unspread(_jar_params), _jar_mesh, "cylindrical"),
+    "mug": _ClassBuilder(_unspread(_mug_params), _mug_mesh, "none"),
+    "pitcher": _ClassBuilder(_unspread(_pitcher_params), _pitcher_mesh, "none"),
     "tape": _ClassBuilder(_tape_params, _tape_mesh, "cylindrical"),
 }
 
@@ -985,6 +1046,19 @@ def object_key(class_name: str, instance: int, seed: int) -> list[int]:
     """[seed, instance, crc32(class name)]: the seed sequence of everything random about an
     object (shape parameters; with a suffix 1 its surface samples, 2 its grasp fitting)."""
     return [seed, instance, zlib.crc32(class_name.encode("utf-8"))]
+
+
+_PLASTIC = 1.324717957244746  # x^3 = x + 1: the R2 sequence's generator
+
+
+def instance_spread(class_name: str, instance: int, seed: int) -> np.ndarray:
+    """(2,) point in [0, 1)^2 of instance `instance` in its class's R2 low-discrepancy sequence
+    (Roberts 2018), shifted by the (seed, class): the first ten instances lie at least 0.24
+    apart (torus distance 0.24 or more), so the shape parameters that follow it set the
+    instances of a class apart (render.objects.similarity)."""
+    shift = np.random.default_rng([seed, zlib.crc32(class_name.encode("utf-8")), 3]).random(2)
+    step = np.array([1.0 / _PLASTIC, 1.0 / _PLASTIC**2])
+    return (shift + instance * step) % 1.0
 
 
 def class_rng(class_name: str, instance: int, seed: int) -> np.random.Generator:
@@ -1021,7 +1095,9 @@ def make_procedural(
         raise ValueError(f"point_spacing must be positive, got {point_spacing}")
     instance, seed = int(instance), int(seed)
     builder = _CLASSES[class_name]
-    params = builder.draw(class_rng(class_name, instance, seed))
+    params = builder.draw(
+        class_rng(class_name, instance, seed), instance_spread(class_name, instance, seed)
+    )
     mesh_spacing = MESH_SPACING_FACTOR * point_spacing
     built = builder.build(params, mesh_spacing)
     mesh, offset = to_canonical(built, max_edge=2.0 * point_spacing)
