@@ -50,6 +50,7 @@ from render.manifest import (
     write_manifest,
 )
 from render.objects import MeshFileError, ObjectModel, ObjectSpecError
+from render.objects.similarity import check_distinct_shapes
 from render.objects.spec import plan_objects
 from render.shards import ShardWriter, encode_images, sample_meta, shard_name
 from render.synth import SampleRenderer, num_samples
@@ -265,6 +266,7 @@ def plan_dataset(
     built = [o for o in objects if o is not None]
     if len(built) != len(plans):
         raise ValueError(f"{len(built)} prebuilt objects for a config of {len(plans)}")
+    check_distinct_shapes(built)  # no two objects equal up to per-axis scale (design.md 4)
     manifest = build_manifest(config, built, total, num_shards)
     if existing is not None:
         check_compatible(existing, manifest, out)

@@ -664,7 +664,7 @@ def _tape_params(rng: np.random.Generator, spread: np.ndarray) -> Params:
         "core_protrusion": protrusion,
         "rim_radius": outer,  # the roll's ring plays the rim for top pinch grasps
         "wall_thickness": outer - tape_inner,
-        "rim_height": width + 2.0 * protrusion,
+        "rim_height": width + protrusion,  # the tape's top (the core stands higher)
     }
 
 
