@@ -35,9 +35,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.incremental_baseline = "antipodal,heightmap"
     c.switch_distance = 0.9  # use DGCM-Net once the nearest feature distance is below this
     # Semantic grasping (evaluate.py semantic): handle grasps of the target mugs, other mugs'
-    # as experience; 3 mugs x 16 queries = 48 handle-visible queries. With ideal depth about 60 %
-    # of views show the handle (40 views suffice), through the sensor model about 14 %: the views
-    # double until 18 do, up to the maximum.
+    # as experience; 3 mugs x 16 queries = 48 handle-visible queries. About 70 % of views show
+    # the handle, with ideal depth or through the sensor model (40 views suffice); a sensor that
+    # loses handles (the first sensor model: 5 of 36) makes the views double until 18 do.
     c.semantic_views_per_mug = 40
     c.semantic_max_views_per_mug = 320
     c.semantic_experiences_per_mug = 2
