@@ -54,7 +54,9 @@ def test_samples_hold_the_contract(tiny_dataset):
     assert (s["normals"][~m] == 0).all() and (s["vdnoc"][~m] == 0).all()
     np.testing.assert_allclose(np.linalg.norm(s["normals"][m], axis=-1), 1, atol=0.02)
     assert s["normals"][m][:, 2].mean() < -0.3  # facing the camera
-    assert np.abs(s["vdnoc"][m]).max() <= 1 + 1e-6
+    # Within [-1, 1] up to float32 rounding: a point ~1 m from the camera carries ~6e-8 m of it,
+    # and dividing by a half extent down to ~1 cm (a flat face seen head-on) makes that ~6e-6.
+    assert np.abs(s["vdnoc"][m]).max() <= 1 + 1e-5
     assert s["class_name"] in {"can", "mug", "box"}
 
 
