@@ -2,10 +2,12 @@
 worker processes make the same batches, in step order, as the background thread."""
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
 
+from dgcmjax.training import loader
 from dgcmjax.training.batches import PairBatch, PairSampler
 from dgcmjax.training.loader import batches
 from render.dataset import open_dataset
@@ -41,7 +43,12 @@ def test_rows_outside_the_batch_are_refused(sampler):
         sampler.batch(0, None, range(0, 4, 2))
 
 
-def test_worker_processes_make_the_threads_batches_in_step_order(sampler):
+@pytest.mark.parametrize("handover", ["shared memory", "pickled"])
+def test_worker_processes_make_the_threads_batches_in_step_order(sampler, handover, monkeypatch):
+    """Both hand-overs: blocks in /dev/shm, and pickled results where /dev/shm is too small."""
+    if handover == "pickled":
+        monkeypatch.setattr(loader, "_shared_blocks", lambda count, nbytes: None)
+
     def first(n, **kw):
         out = []
         for step, batch in batches(sampler, 3, **kw):
@@ -50,7 +57,9 @@ def test_worker_processes_make_the_threads_batches_in_step_order(sampler):
                 return out
 
     threaded = first(4, workers=0)
+    shared_before = set(os.listdir("/dev/shm"))
     pooled = first(4, workers=2, positive_rows=None, negative_rows=None)
+    assert set(os.listdir("/dev/shm")) <= shared_before, "the loader left blocks in /dev/shm"
     assert [s for s, _ in threaded] == [s for s, _ in pooled] == [3, 4, 5, 6]
     for (_, a), (_, b) in zip(threaded, pooled, strict=True):
         assert_same(a, b)

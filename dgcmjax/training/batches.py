@@ -57,6 +57,22 @@ class PairBatch:
         """The arrays the training step takes."""
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "sources"}
 
+    @staticmethod
+    def layout(positives: int, negatives: int, size: int) -> list[tuple[str, tuple, np.dtype]]:
+        """(field, shape, dtype) of every array of a batch of P positives, N negatives, S px."""
+        P, N, S = positives, negatives, size
+        image, f32 = (S, S, 3), np.dtype(np.float32)
+        return [
+            ("normals_i", (P, *image), f32),
+            ("normals_e", (P, *image), f32),
+            ("vdnoc_e", (P, *image), f32),
+            ("target", (P, *image), f32),
+            ("mask_i", (P, S, S), np.dtype(bool)),
+            ("negative_i", (N, *image), f32),
+            ("negative_e", (N, *image), f32),
+            ("sources", (P + N, 2), np.dtype(np.int64)),
+        ]
+
 
 def occlusion_mask(mask: np.ndarray, rng: np.random.Generator, max_fraction: float) -> np.ndarray:
     """(S, S) bool pixels of ``mask`` hidden by a straight-edged occluder.

@@ -12,11 +12,19 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import multiprocessing as mp
+import os
 import queue
 import threading
+import warnings
 from collections.abc import Iterator
+from multiprocessing import shared_memory
+
+import numpy as np
 
 from dgcmjax.training.batches import PairBatch, PairSampler, SamplerSpec
+
+Layout = list[tuple[str, tuple, np.dtype]]
+_ALIGN = 64  # bytes: every array of a block starts on a cache line
 
 _worker_sampler: PairSampler | None = None  # the sampler of this worker process
 
@@ -29,6 +37,65 @@ def _start_worker(spec: SamplerSpec) -> None:
 def _worker_batch(step: int, positive_rows: range | None, negative_rows: range | None) -> PairBatch:
     assert _worker_sampler is not None, "worker used before its initializer ran"
     return _worker_sampler.batch(step, positive_rows, negative_rows)
+
+
+def _aligned_bytes(shape: tuple, dtype: np.dtype) -> int:
+    """Bytes an array of ``shape`` and ``dtype`` takes in a block, rounded up to ``_ALIGN``."""
+    return -(-int(np.prod(shape)) * dtype.itemsize // _ALIGN) * _ALIGN
+
+
+def _block_bytes(layout: Layout) -> int:
+    """Bytes of a block holding ``layout``'s arrays end to end."""
+    return max(1, sum(_aligned_bytes(shape, dtype) for _, shape, dtype in layout))
+
+
+def _views(buffer: memoryview, layout: Layout) -> dict[str, np.ndarray]:
+    """``layout``'s arrays over ``buffer`` (no copy; drop them before the block is closed)."""
+    views, offset = {}, 0
+    for name, shape, dtype in layout:
+        views[name] = np.frombuffer(buffer, dtype, int(np.prod(shape)), offset).reshape(shape)
+        offset += _aligned_bytes(shape, dtype)
+    return views
+
+
+def _worker_batch_into(
+    step: int, positive_rows: range, negative_rows: range, layout: Layout, block_name: str
+) -> None:
+    """Build batch ``step`` and write it into the shared-memory block ``block_name``."""
+    batch = _worker_batch(step, positive_rows, negative_rows)
+    block = shared_memory.SharedMemory(block_name)
+    try:
+        _write_block(block.buf, layout, batch)
+    finally:
+        block.close()
+
+
+def _write_block(buffer: memoryview, layout: Layout, batch: PairBatch) -> None:
+    """Copy ``batch`` into ``buffer`` (its views end with this call, so the block can close)."""
+    for name, view in _views(buffer, layout).items():
+        view[...] = getattr(batch, name)
+
+
+def _read_block(block: shared_memory.SharedMemory, layout: Layout) -> PairBatch:
+    """A copy of the batch in ``block``, so the block can take the next one."""
+    return PairBatch(**{name: view.copy() for name, view in _views(block.buf, layout).items()})
+
+
+def _shared_blocks(count: int, nbytes: int) -> list[shared_memory.SharedMemory] | None:
+    """``count`` new blocks of ``nbytes``, or None where /dev/shm has not room for twice that
+    (a tmpfs short of room kills the writer with SIGBUS on first touch, not with an error)."""
+    try:
+        stat = os.statvfs("/dev/shm")
+    except OSError:
+        return None
+    if stat.f_bavail * stat.f_frsize < 2 * count * nbytes:
+        warnings.warn(
+            f"/dev/shm has less than {2 * count * nbytes / 1e6:.0f} MB free: loader workers pickle "
+            "their batches instead (slower; give the container a larger --shm-size)",
+            stacklevel=3,
+        )
+        return None
+    return [shared_memory.SharedMemory(create=True, size=nbytes) for _ in range(count)]
 
 
 def batches(
@@ -51,6 +118,10 @@ def batches(
     if workers == 0:
         yield from _thread_batches(sampler, start, positive_rows, negative_rows, depth or 2)
         return
+    positive_rows = range(sampler.positives) if positive_rows is None else positive_rows
+    negative_rows = range(sampler.negatives) if negative_rows is None else negative_rows
+    depth = depth or 2 * workers
+    layout = PairBatch.layout(len(positive_rows), len(negative_rows), sampler.ds.size)
     context = mp.get_context("forkserver")
     context.set_forkserver_preload(["dgcmjax.training.batches"])
     pool = concurrent.futures.ProcessPoolExecutor(
@@ -59,18 +130,32 @@ def batches(
         initializer=_start_worker,
         initargs=(sampler.spec(),),
     )
+    blocks = _shared_blocks(depth, _block_bytes(layout))
+    free = collections.deque(blocks or [None] * depth)
     pending: collections.deque = collections.deque()
     step = start
     try:
         while True:
-            while len(pending) < (depth or 2 * workers):
-                future = pool.submit(_worker_batch, step, positive_rows, negative_rows)
-                pending.append((step, future))
+            while free:
+                block = free.popleft()
+                if block is None:
+                    future = pool.submit(_worker_batch, step, positive_rows, negative_rows)
+                else:
+                    future = pool.submit(
+                        _worker_batch_into, step, positive_rows, negative_rows, layout, block.name
+                    )
+                pending.append((step, block, future))
                 step += 1
-            done_step, future = pending.popleft()
-            yield done_step, future.result()
+            done_step, block, future = pending.popleft()
+            result = future.result()  # raises what the worker raised
+            batch = result if block is None else _read_block(block, layout)
+            free.append(block)
+            yield done_step, batch
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        for block in blocks or []:
+            block.close()
+            block.unlink()
 
 
 def _thread_batches(
