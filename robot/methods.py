@@ -141,16 +141,25 @@ class FusedMethod:
 
 class IncrementalMethod:
     """The paper's incremental rule: DGCM-Net once its nearest experience is nearer than
-    ``switch_distance`` (and it proposes something), the baseline otherwise."""
+    ``switch_distance`` (and it proposes something), the baseline otherwise; and the baseline
+    for the attempt after one of DGCM-Net's fails (this project's addition: a near experience
+    of another object whose transfer failed gets the object a stored success of its own, where
+    the paper's rule would keep retrying it; docs/design.md section 6)."""
 
     name = "incremental"
 
     def __init__(self, dgcm: DgcmMethod, baseline, switch_distance: float) -> None:
         self.dgcm, self.baseline, self.switch_distance = dgcm, baseline, switch_distance
+        self.baseline_next = False  # DGCM-Net's last attempt on this object failed
+
+    def record_outcome(self, proposer: str, success: bool) -> None:
+        """Tell the rule how the last attempt ended: who proposed it, and whether it held."""
+        self.baseline_next = proposer == DgcmMethod.name and not success
 
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
         experience = self.dgcm.propose(observation, rng)
-        if experience.nearest_distance < self.switch_distance and experience.candidates:
+        near = experience.nearest_distance < self.switch_distance
+        if near and experience.candidates and not self.baseline_next:
             return experience
         base = self.baseline.propose(observation, rng)
         base.nearest_distance = experience.nearest_distance

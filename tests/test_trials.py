@@ -88,6 +88,11 @@ def test_dgcm_trial_and_incremental_storage(tmp_path):
     assert record.success, record.detail
     assert len(db) == 5 * tops + 5  # the success was stored, with its duplicates
     assert {g.source for g in db.groups()} >= {"trial:can-005/0"}
+    # After a DGCM-Net failure the next attempt is the baseline's, then DGCM-Net's again.
+    method.record_outcome("dgcm", False)
+    assert run_trial(scene, method, "can-005/1", 1, 4).proposer == "heightmap"
+    method.record_outcome("heightmap", False)
+    assert run_trial(scene, method, "can-005/2", 2, 5).proposer == "dgcm"
     scene.close()
     db.close()
 

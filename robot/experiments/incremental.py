@@ -1,5 +1,6 @@
 """Incremental learning: objects of classes absent from the database; the baseline until the
-nearest feature distance drops below a threshold, then DGCM-Net; every success is stored; at least
+nearest feature distance drops below a threshold, then DGCM-Net (the baseline again for the
+attempt after a DGCM-Net failure); every success is stored; at least
 ``incremental_attempts`` attempts, and on until ten follow the second success."""
 
 from __future__ import annotations
@@ -78,7 +79,9 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
             attempt = len(successes)
             trial_id = f"{obj.object_id}/{attempt}"
             if trial_id in log.records:
-                successes.append(bool(log.records[trial_id]["success"]))
+                done = log.records[trial_id]
+                method.record_outcome(done["proposer"], bool(done["success"]))
+                successes.append(bool(done["success"]))
                 progress.update()
                 continue
             seed = trial_seed(config, 500 + index, attempt)
@@ -93,6 +96,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
                 on_success=success_recorder(db, model, obj, trial_id),
             )
             log.append(record)
+            method.record_outcome(record.proposer, bool(record.success))
             successes.append(bool(record.success))
             progress.update()
         progress.close()
