@@ -4,7 +4,7 @@
 finish_crop` (normals, VD-NOC normalisation), :func:`render.kernels.visible_points` and the
 shard encoding (render.shards) do in a dozen passes with full-image temporaries: for a depth
 crop whose object mask is ``depth > 0`` (rendered and quantised), the same numbers, bit for bit.
-tests/test_packing.py checks it against that unfused path.
+tests/test_kernels.py checks it against that unfused path.
 
 Layout (render.shards ``FORMAT`` 1): mask bits (``np.packbits`` order), the depth of the M mask
 pixels in units of ``resolution`` (uint16 little-endian), their normals x 127 (int8 x 3), pixels
@@ -13,12 +13,10 @@ in row-major order; then the visible surface points' bits (``np.packbits`` order
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 
-from render.kernels import box_normal, pixel_rays_xy, smoothed_depth
+from render.kernels import box_normal, pixel_rays_xy, smoothed_depth, visible_points
 
 # As render.kernels: no fast-math, so the arithmetic is exactly the unfused kernels'.
 _jit = numba.njit(cache=True, nogil=True, fastmath=False)
@@ -64,8 +62,8 @@ def sample_record(
     """The stored bytes of a (S, S) float32 depth crop (metres, mask ``depth > 0``) seen through
     ``fx, fy, cx, cy`` and of its object's camera-frame surface points (N, 3) with normals (N, 3).
 
-    Normals as ``surface_normals(depth, depth > 0, ..., sigma, radius)``; a point is visible as
-    in ``visible_points(points, point_normals, depth, ..., tolerance)``.
+    Normals as ``surface_normals(depth, depth > 0, ..., sigma, radius)``; visibility is
+    :func:`render.kernels.visible_points` ``(points, point_normals, depth, ..., tolerance)``.
 
     Returns:
         bytes (uint8 array, layout above), VD-NOC centre (3,) and extent (3,) of the mask's
@@ -100,17 +98,10 @@ def sample_record(
                     )
                 k += 1
     tail = n_mask + 5 * count
+    seen = visible_points(points, point_normals, depth, fx, fy, cx, cy, tolerance)
     visible = 0
     for k in range(n_points):
-        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
-        n_dot_p = point_normals[k, 0] * px + point_normals[k, 1] * py + point_normals[k, 2] * pz
-        if pz <= 0 or n_dot_p >= 0:
-            continue
-        u = math.floor(fx * px / pz + cx)
-        v = math.floor(fy * py / pz + cy)
-        if 0 <= u < w and 0 <= v < h:
-            d = depth[v, u]
-            if d > 0 and abs(pz - d) < tolerance:
-                out[tail + (k >> 3)] |= np.uint8(128 >> (k & 7))
-                visible += 1
+        if seen[k]:
+            out[tail + (k >> 3)] |= np.uint8(128 >> (k & 7))
+            visible += 1
     return out, center, extent, count, visible

@@ -14,6 +14,7 @@ Every method maps one observation (head-camera depth, intrinsics, the segmentati
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
@@ -36,6 +37,13 @@ class Observation:
     K: np.ndarray
     segmentation: Segmentation
 
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """(N, 3) unit normals of the segmented points (the mask's pixels in row-major order),
+        computed once however many methods (``fused``: both) ask."""
+        seg = self.segmentation
+        return surface_normals(self.depth, seg.mask, self.K)[seg.mask].astype(np.float64)
+
 
 @dataclass
 class Proposals:
@@ -55,12 +63,6 @@ class Proposals:
     timings_ms: dict[str, float] = field(default_factory=dict)
     source: str = ""
     sets: dict[str, list[Candidate]] = field(default_factory=dict)
-
-
-def object_normals(observation: Observation) -> np.ndarray:
-    """(N, 3) unit normals of the segmented points (the mask's pixels in row-major order)."""
-    seg = observation.segmentation
-    return surface_normals(observation.depth, seg.mask, observation.K)[seg.mask].astype(np.float64)
 
 
 class DgcmMethod:
@@ -102,7 +104,7 @@ class AntipodalMethod:
 
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
         seg = observation.segmentation
-        candidates = antipodal_grasps(seg.points, object_normals(observation), seg.plane, rng=rng)
+        candidates = antipodal_grasps(seg.points, observation.normals, seg.plane, rng=rng)
         return Proposals(candidates, source="antipodal")
 
 
@@ -132,7 +134,7 @@ class FusedMethod:
             base.candidates,
             experience.candidates,
             seg.points,
-            object_normals(observation),
+            observation.normals,
             seg.plane,
         )
         sets = {"antipodal": base.candidates, "dgcm": experience.candidates}

@@ -69,7 +69,7 @@ def build(config: ml_collections.ConfigDict, init_weights: bool = True):
     state (parameters, batch statistics, optimizer state) is float32 whatever it is.
     """
     cfg = model_config(config)
-    dtype = config.get("compute_dtype", "float32")
+    dtype = config.get("compute_dtype", ADDED_FIELDS["compute_dtype"])
     model = DGCMNet(cfg, rngs=nnx.Rngs(config.seed), dtype=dtype)
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     weights = config.get("imagenet_weights", "")

@@ -194,16 +194,22 @@ def rotated_distance(
     return float(0.5 * (to_b.mean() + to_a.mean()) + max(to_b.max(), to_a.max()))
 
 
-def shape_distance(a: ShapeSignature, b: ShapeSignature, threshold: float = np.inf) -> float:
+def shape_distance(
+    a: ShapeSignature,
+    b: ShapeSignature,
+    threshold: float = np.inf,
+    bounds: np.ndarray | None = None,
+) -> float:
     """`rotated_distance` minimised over the rotations, searched from the closest distance
     fields on (the rotation that matches has fields equal up to their error), at most
     `_KEEP_ROTATIONS` of them. With a finite `threshold`, the search stops at a distance below
     it and skips rotations whose field bound is above it (their distance is, too); a searched
     distance (an upper bound) below threshold + `_EXACT_MARGIN` is refined (the search
     overestimates single distances by up to about 0.013 for points 0.005 off the surface).
-    Returns the smallest distance found (inf if every rotation's field bound is above
-    `threshold`)."""
-    bounds = field_bounds(a, [b])[0]
+    `bounds`: the pair's (24,) `field_bounds`, where the caller has them already. Returns the
+    smallest distance found (inf if every rotation's field bound is above `threshold`)."""
+    if bounds is None:
+        bounds = field_bounds(a, [b])[0]
     best = np.inf
     for r in np.argsort(bounds, kind="stable")[:_KEEP_ROTATIONS]:
         if bounds[r] > threshold:
@@ -249,7 +255,7 @@ def scale_equivalent_pairs(
         for offset, b in enumerate(others):
             if bounds[offset].min() > threshold or clearly_different(a, b):
                 continue
-            distance = shape_distance(a, b, threshold)
+            distance = shape_distance(a, b, threshold, bounds[offset])
             if distance < threshold:
                 pairs.append((i, i + 1 + offset, distance))
     return pairs

@@ -20,7 +20,7 @@ import numpy as np
 from dgcmjax.experience.clustering import fuse_scores, is_near
 from render.objects import MAX_GRASP_WIDTH
 from robot.baselines import Candidate, pose_quality
-from robot.methods import Observation, Proposals, object_normals
+from robot.methods import Observation, Proposals
 from robot.scene import Scene
 from robot.trial import TrialRecord, feasible_pose
 
@@ -41,7 +41,7 @@ def describe_set(
         return []
     seg = observation.segmentation
     poses = np.stack([c.T_cam_grasp for c in shown])
-    quality, _ = pose_quality(seg.points, object_normals(observation), seg.plane, poses)
+    quality, _ = pose_quality(seg.points, observation.normals, seg.plane, poses)
     return [
         {
             "T_cam_grasp": np.round(c.T_cam_grasp, 5).tolist(),
