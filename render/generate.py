@@ -55,6 +55,7 @@ from render.objects.spec import plan_objects
 from render.shards import ShardWriter, encode_images, sample_meta, shard_name
 from render.synth import SampleRenderer, num_samples
 from render.tempfiles import TEMP_MARK, removable, remove_leftovers
+from render.ziparchive import MAX_MEMBERS
 
 # Mesa's llvmpipe rasterises in the calling thread: workers are processes, and rasteriser threads
 # would only contend with them for the same cores (0 measured fastest, also for one process).
@@ -112,6 +113,12 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     for field in ("instances_per_class", "poses_per_object", "scales_per_pose"):
         positive_int(field)
     positive_int("samples_per_shard")
+    need(
+        config.samples_per_shard <= MAX_MEMBERS - 2,
+        "samples_per_shard",
+        f"must be at most {MAX_MEMBERS - 2:,} (a shard is one ZIP archive of its samples and "
+        f"2 more members, {MAX_MEMBERS:,} at most)",
+    )
     interval("scale_range", 1e-3, 1e3)
     interval("distance_m", 1e-2, 1e3)
     interval("view_angles_deg", -180.0, 180.0)

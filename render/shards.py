@@ -10,8 +10,8 @@ Layout of ``shards/NNNNN.zip`` (format version ``FORMAT``):
 - ``shard.json``: shard index, first sample and count, format version, config hash.
 
 ZIP stores a CRC-32 per member, so a damaged file is detected on read. A writer fills
-``NNNNN.zip.tmp-<host>-<pid>`` (render.tempfiles) and renames it into place after an fsync: a
-shard file that exists is complete. Every member carries the same fixed time
+``NNNNN.zip.tmp-<host>-<pid>`` (render.tempfiles, through render.ziparchive) and renames it
+into place after an fsync: a shard file that exists is complete. Every member carries the same fixed time
 (``ZIP_TIME``), so a shard's bytes are a function of its samples alone, not of when it was written.
 """
 
@@ -29,6 +29,7 @@ import numpy as np
 
 from render.synth import RenderedSample
 from render.tempfiles import fsync_dir, temp_path
+from render.ziparchive import PERMISSIONS, ZipArchiveWriter
 
 FORMAT = 1
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # every member's timestamp (the earliest ZIP can store)
@@ -129,20 +130,14 @@ def sample_meta(sample: RenderedSample, g: int) -> dict[str, np.ndarray]:
     }
 
 
-def zip_member(name: str, compress_level: int) -> zipfile.ZipInfo:
-    """A member header with the fixed ``ZIP_TIME`` (so the archive's bytes carry no clock)."""
-    info = zipfile.ZipInfo(name, date_time=ZIP_TIME)
-    info.compress_type = zipfile.ZIP_DEFLATED if compress_level > 0 else zipfile.ZIP_STORED
-    info.external_attr = 0o644 << 16
-    return info
-
-
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """``np.savez`` of ``arrays`` (in this order), every member at ``ZIP_TIME``."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
         for key, value in arrays.items():
-            with zf.open(zip_member(f"{key}.npy", 0), "w", force_zip64=True) as f:
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_TIME)
+            info.external_attr = PERMISSIONS
+            with zf.open(info, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
     return buf.getvalue()
 
@@ -160,27 +155,25 @@ class ShardWriter:
         self.level = compress_level
         self.tmp = temp_path(self.path)
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
-        method = zipfile.ZIP_DEFLATED if self.level > 0 else zipfile.ZIP_STORED
-        self._zip = zipfile.ZipFile(self.tmp, "w", method, compresslevel=self.level or None)
+        self._file = open(self.tmp, "wb")  # noqa: SIM115 (closed by commit or abort)
+        self._zip = ZipArchiveWriter(self._file, ZIP_TIME, self.level)
         self._meta: dict[str, list[np.ndarray]] = {k: [] for k in META_FIELDS}
 
-    def _write(self, name: str, data: bytes) -> None:
-        self._zip.writestr(zip_member(name, self.level), data, compresslevel=self.level or None)
-
     def add(self, g: int, blob: bytes, meta: dict[str, np.ndarray]) -> None:
-        self._write(member_name(g), blob)
+        self._zip.write(member_name(g), blob)
         for key in META_FIELDS:
             self._meta[key].append(meta[key])
 
     def commit(self) -> None:
         try:
             meta = {k: np.asarray(v, dtype=META_FIELDS[k][0]) for k, v in self._meta.items()}
-            self._write("meta.npz", npz_bytes(meta))
+            self._zip.write("meta.npz", npz_bytes(meta))
             info = {**self.info, "format": FORMAT, "count": len(self._meta["sample_index"])}
-            self._write("shard.json", json.dumps(info, sort_keys=True).encode())
+            self._zip.write("shard.json", json.dumps(info, sort_keys=True).encode())
             self._zip.close()
-            with open(self.tmp, "rb+") as f:
-                os.fsync(f.fileno())
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
             os.replace(self.tmp, self.path)
         except BaseException:
             self.abort()
@@ -188,10 +181,10 @@ class ShardWriter:
         fsync_dir(self.path.parent)
 
     def abort(self) -> None:
-        """Drop the shard: close the archive (ignoring errors) and remove the temporary."""
+        """Drop the shard: close the file (ignoring errors) and remove the temporary."""
         try:
-            self._zip.close()
-        except Exception:  # closing writes the directory, which can fail as the adds did
+            self._file.close()
+        except Exception:  # closing flushes the buffer, which can fail as the adds did
             pass
         finally:
             self.tmp.unlink(missing_ok=True)

@@ -24,6 +24,7 @@ from render.objects import MeshFileError
         (["--num-shards", "16"], "use --num-shards 15 or fewer"),  # 2 a shard: the 16th empty
         (["--num-shards", "31"], "would be empty"),
         (["--config.samples_per_shard=0"], "samples_per_shard=0: must be an integer >= 1"),
+        (["--config.samples_per_shard=70000"], "must be at most 65,533"),
         (["--config.poses_per_object=0"], "poses_per_object=0: must be an integer >= 1"),
         (["--config.scales_per_pose=-1"], "scales_per_pose=-1"),
         (["--config.depth_resolution_m=1e-6"], "uint16"),
