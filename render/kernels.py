@@ -86,23 +86,28 @@ def smoothed_depth(
                 vv[i - pr0, j - pc0] = 1.0
     bw = c1 - c0
     rows_h = r1 - r0 + 2 * radius  # rows the vertical pass reads
-    # Tap loops outside, pixel loops inside: the inner loops vectorise.
+    # Tap loops outside, pixel loops inside, over one row each: the inner loops vectorise (a
+    # pixel's sum still adds its taps in order, so the floats are the scalar loop's).
     num_h = np.zeros((rows_h, bw), dtype=np.float32)
     den_h = np.zeros((rows_h, bw), dtype=np.float32)
     for i in range(rows_h):
+        num, den, z_row, v_row = num_h[i], den_h[i], zv[i + radius], vv[i + radius]
         for k in range(2 * radius + 1):
             t = taps[k]
             for j in range(bw):
-                num_h[i, j] += t * zv[i + radius, j + k]
-                den_h[i, j] += t * vv[i + radius, j + k]
+                num[j] += t * z_row[j + k]
+            for j in range(bw):
+                den[j] += t * v_row[j + k]
     num_v = np.zeros((r1 - r0, bw), dtype=np.float32)
     den_v = np.zeros((r1 - r0, bw), dtype=np.float32)
     for i in range(r1 - r0):
+        num, den = num_v[i], den_v[i]
         for k in range(2 * radius + 1):
-            t = taps[k]
+            t, num_row, den_row = taps[k], num_h[i + k], den_h[i + k]
             for j in range(bw):
-                num_v[i, j] += t * num_h[i + k, j]
-                den_v[i, j] += t * den_h[i + k, j]
+                num[j] += t * num_row[j]
+            for j in range(bw):
+                den[j] += t * den_row[j]
     out = np.zeros((r1 - r0, bw), dtype=np.float32)
     for i in range(r1 - r0):
         for j in range(bw):

@@ -163,3 +163,25 @@ def test_metric_depth_is_the_numpy_conversion():
     assert (want == 0).any() and (want > 0).any()
     got = kernels.metric_depth(raw, float(c), float(d), far_cut)
     assert got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_smoothed_depth_is_scipys_normalised_gaussian_convolution(seed):
+    """Against ``scipy.ndimage`` in float64 (a second implementation; float32 sums: 1e-5)."""
+    from scipy import ndimage
+
+    _, depth = random_crop(np.random.default_rng(100 + seed))
+    valid = depth > 0
+    radius = normal_radius_px(NORMAL_SIGMA_PX)
+    rows, cols = np.nonzero(valid)
+    r0, r1 = max(rows.min() - 3, 0), min(rows.max() + 4, SIZE)
+    c0, c1 = max(cols.min() - 3, 0), min(cols.max() + 4, SIZE)
+    ours = kernels.smoothed_depth(depth, valid, NORMAL_SIGMA_PX, radius, r0, r1, c0, c1)
+
+    def blur(image: np.ndarray) -> np.ndarray:
+        truncate = radius / NORMAL_SIGMA_PX
+        return ndimage.gaussian_filter(image, NORMAL_SIGMA_PX, mode="constant", truncate=truncate)
+
+    num, den = blur(depth.astype(np.float64) * valid), blur(valid.astype(np.float64))
+    expected = np.where(den > 1e-4, num / np.where(den > 1e-4, den, 1.0), 0.0)[r0:r1, c0:c1]
+    np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-6)
