@@ -1,24 +1,28 @@
 """Data-generation throughput, measured (a benchmark, not a test).
 
     python -m render.bench --config configs/data/paper.py --json bench.json [--shards N]
-        [--workers N] [--ray local|auto|ADDRESS|none]
+        [--workers N] [--rounds R] [--ray local|auto|ADDRESS|none]
 
 Generates ``--shards`` of the config's real shards, spread evenly over the dataset (so over its
-classes), once with one worker and once with the default number, and prints and writes:
+classes), ``--rounds`` times with one worker (each round followed at once by the bare renders
+it is compared with) and once with the default number, and prints and writes:
 
 - ``samples_per_s``: the whole pipeline with the default number of workers, writing included,
   from the call to the last shard on disk (worker start-up included);
-- ``samples_per_s_1worker``: the same in one process;
+- ``samples_per_s_1worker``: the same in one process (median over the rounds);
 - ``render_only_per_s``: bare MuJoCo depth renders of the very same windows (object, pose,
-  scale, crop intrinsics read back from the dataset), one process, in the same run;
-- ``pipeline_vs_render``: samples_per_s_1worker / render_only_per_s;
+  scale, crop intrinsics read back from the dataset), one process (median over the rounds);
+- ``pipeline_vs_render``: the median over the rounds of each round's samples_per_s_1worker /
+  render_only_per_s (a pair measured seconds apart, so a shared machine's drift cancels);
+  ``rounds`` holds each round's three figures;
 - ``workers_speedup``: samples_per_s / samples_per_s_1worker;
 - ``samples_per_s_ray``: the same shards as Ray tasks (``--ray``, default ``local``: a Ray
   started here with the default number of CPUs), from the first task to the last shard on disk;
   ``ray_start_s`` is the time to start or join Ray, outside that figure; ``ray_same_bytes``
   whether its shards equal the local run's (null, with ``ray`` saying why, when not run);
 - ``bytes_per_sample``: shard bytes on disk per sample;
-- ``stage_ms``: per-sample milliseconds of each stage in the one-worker run, and ``recrop_rate``.
+- ``stage_ms``: per-sample milliseconds of each stage in the last one-worker round, and
+  ``recrop_rate``.
 """
 
 from __future__ import annotations
@@ -99,9 +103,17 @@ def ray_available() -> bool:
     return True
 
 
-def run(config, shards: int, workers: int | None, ray_address: str | None = None) -> dict:
-    """Measure the config's pipeline on ``shards`` of its real shards spread over the dataset
-    (with ``ray_address``, also as Ray tasks)."""
+def run(
+    config,
+    shards: int,
+    workers: int | None,
+    ray_address: str | None = None,
+    rounds: int = 3,
+) -> dict:
+    """Measure the config's pipeline on ``shards`` of its real shards spread over the dataset,
+    one worker against bare renders in ``rounds`` pairs (with ``ray_address``, also as Ray
+    tasks). Stage times (``stage_ms``) are the last round's (the first one's include loading
+    the compiled kernels)."""
     work = Path(tempfile.mkdtemp(prefix="render-bench-"))
     try:
         t0 = time.perf_counter()
@@ -109,34 +121,34 @@ def run(config, shards: int, workers: int | None, ray_address: str | None = None
         build_s = time.perf_counter() - t0
         picked = spread_shards(manifest["num_shards"], shards)
         indices = ",".join(str(k) for k in picked)
-        results = {}
-        for name, n_workers in (("one", 1), ("default", workers)):
+
+        def generate_into(name: str, n_workers: int | None, **kwargs) -> tuple[Path, dict]:
             out = work / name
             shutil.copytree(work / "objects-only" / "objects", out / "objects")
-            results[name] = generate(
+            result = generate(
                 config,
                 out,
                 workers=n_workers,
                 shard_indices=indices,
                 show_progress=True,
                 prebuilt_objects=objects,
+                **kwargs,
             )
+            return out, result
+
+        per_round = []
+        for r in range(rounds):
+            shutil.rmtree(work / f"one-{r - 1}", ignore_errors=True)  # the previous round's
+            one_dir, one = generate_into(f"one-{r}", 1)
+            render_rate = bare_render_rate(one_dir, picked, objects)
+            per_round.append((one, render_rate))
+        default_dir, default = generate_into("default", workers)
         ray_figures: dict = {"samples_per_s_ray": None, "ray_same_bytes": None, "ray": "not run"}
         if ray_address is not None:
-            out = work / "ray"
-            shutil.copytree(work / "objects-only" / "objects", out / "objects")
-            ray_run = generate(
-                config,
-                out,
-                workers=workers,
-                shard_indices=indices,
-                show_progress=True,
-                prebuilt_objects=objects,
-                ray_address=ray_address,
-            )
+            ray_dir, ray_run = generate_into("ray", workers, ray_address=ray_address)
             same = all(
-                (out / "shards" / shard_name(k)).read_bytes()
-                == (work / "default" / "shards" / shard_name(k)).read_bytes()
+                (ray_dir / "shards" / shard_name(k)).read_bytes()
+                == (default_dir / "shards" / shard_name(k)).read_bytes()
                 for k in picked
             )
             ray_figures = {
@@ -146,12 +158,22 @@ def run(config, shards: int, workers: int | None, ray_address: str | None = None
                 "ray_same_bytes": same,
                 "ray": ray_address,
             }
-        render_rate = bare_render_rate(work / "one", picked, objects)
-        one, default = results["one"], results["default"]
-        n = one["samples"]
+        rounds_report = [
+            {
+                "samples_per_s_1worker": one["samples_per_s"],
+                "render_only_per_s": rate,
+                "pipeline_vs_render": one["samples_per_s"] / rate,
+            }
+            for one, rate in per_round
+        ]
+
+        def median(key: str) -> float:
+            return float(np.median([r[key] for r in rounds_report]))
+
+        n = one["samples"]  # the last round's: its stage times are warm
         stats = one["stats"]
         stage_ms = {k[:-2]: 1e3 * v / n for k, v in sorted(stats.items()) if k.endswith("_s")}
-        shown = {int(k) for shard in picked for k in read_shard_meta(work / "one", shard)}
+        shown = {int(k) for shard in picked for k in read_shard_meta(one_dir, shard)}
         classes = sorted({objects[k].class_name for k in shown})
         return {
             "samples": n,
@@ -159,12 +181,13 @@ def run(config, shards: int, workers: int | None, ray_address: str | None = None
             "classes": classes,
             "workers": default["workers"],
             "samples_per_s": default["samples_per_s"],
-            "samples_per_s_1worker": one["samples_per_s"],
-            "render_only_per_s": render_rate,
-            "pipeline_vs_render": one["samples_per_s"] / render_rate,
-            "workers_speedup": default["samples_per_s"] / one["samples_per_s"],
+            "samples_per_s_1worker": median("samples_per_s_1worker"),
+            "render_only_per_s": median("render_only_per_s"),
+            "pipeline_vs_render": median("pipeline_vs_render"),
+            "workers_speedup": default["samples_per_s"] / median("samples_per_s_1worker"),
+            "rounds": rounds_report,
             **ray_figures,
-            "bytes_per_sample": directory_bytes(work / "default") / default["samples"],
+            "bytes_per_sample": directory_bytes(default_dir) / default["samples"],
             "stage_ms": stage_ms,
             "recrop_rate": stats.get("recrops", 0.0) / n,
             "object_build_s": build_s,
@@ -185,6 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--workers", type=int, default=None, help="default: all cores")
     parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="one-worker runs, each paired with bare renders of its windows (medians reported)",
+    )
+    parser.add_argument(
         "--ray",
         default="local" if ray_available() else "none",
         help="also run the shards on Ray: local, auto, a cluster address, or none "
@@ -192,8 +221,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(rest)
     try:
+        if args.rounds < 1:
+            raise ConfigError(f"--rounds {args.rounds}: must be an integer >= 1")
         config = load_config(args.config, overrides)
-        report = run(config, args.shards, args.workers, None if args.ray == "none" else args.ray)
+        ray_address = None if args.ray == "none" else args.ray
+        report = run(config, args.shards, args.workers, ray_address, args.rounds)
     except (ConfigError, DatasetError, MeshFileError, ObjectSpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
