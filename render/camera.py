@@ -97,6 +97,15 @@ class CropWindow:
         """(4,) float64 ``(x0, y0, w, h)`` in full-image pixels."""
         return np.array([self.x0, self.y0, self.w, self.h])
 
+    def offset_from(self, other: CropWindow) -> float:
+        """Largest difference of the two windows' ``x0, y0, w, h``, in full-image pixels."""
+        return max(
+            abs(self.x0 - other.x0),
+            abs(self.y0 - other.y0),
+            abs(self.w - other.w),
+            abs(self.h - other.h),
+        )
+
     def K_crop(self, K: np.ndarray) -> np.ndarray:
         """(3, 3) intrinsics of the ``size`` x ``size`` crop, given the full image's ``K``."""
         sx, sy = self.size / self.w, self.size / self.h

@@ -263,7 +263,7 @@ class SampleRenderer:
             measured, on_border, count = self._quantise_and_measure(job)
             if count and not on_border:  # a clipped mask's centroid is not the object's
                 again = crop_window(measured, self.K, cfg.crop_extent_m, cfg.crop_size)
-                shift = np.abs(again.box - job.window.box).max() * cfg.crop_size / job.window.w
+                shift = again.offset_from(job.window) * cfg.crop_size / job.window.w
                 if shift > RECROP_TOLERANCE_PX:
                     job.window, job.K_crop = again, again.K_crop(self.K)
                     recrop.append(job)

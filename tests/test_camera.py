@@ -1,6 +1,14 @@
 import numpy as np
 
-from render.camera import HSR_HEAD, backproject, crop_window, pixel_rays, project, resample_nearest
+from render.camera import (
+    HSR_HEAD,
+    CropWindow,
+    backproject,
+    crop_window,
+    pixel_rays,
+    project,
+    resample_nearest,
+)
 
 
 def test_crop_intrinsics_see_the_same_rays_as_the_full_image():
@@ -51,3 +59,10 @@ def test_resample_outside_the_image_is_zero():
     window = crop_window(np.array([0.55, 0.0, 1.0]), HSR_HEAD.K, 0.3, 32)  # right edge
     crop = resample_nearest(image, window)
     assert crop[:, -1].max() == 0 and crop[:, 0].min() == 1
+
+
+def test_window_offset_is_the_largest_box_difference():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a, b = (CropWindow(*rng.uniform(-50, 600, 4), 64) for _ in range(2))
+        assert a.offset_from(b) == np.abs(a.box - b.box).max() == b.offset_from(a)
