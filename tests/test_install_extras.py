@@ -13,8 +13,10 @@ import tomllib
 import numpy as np
 from conftest import BUNDLED_MODEL, REPO
 
-from dgcmjax.experience.clustering import grasp_error
+from dgcmjax.experience.database import ExperienceDB
 from dgcmjax.experience.offline import render_views
+from dgcmjax.experience.proposer import GraspProposer
+from dgcmjax.network.loading import load_model, model_fingerprint
 from render.camera import HSR_HEAD
 from render.objects import make_procedural
 
@@ -121,6 +123,14 @@ def test_remember_and_propose_run_without_the_extras(tmp_path):
     assert "LOADED-BLOCKED \n" in propose.stderr
     result = json.loads(out.read_text())
     assert result["model"] == str(BUNDLED_MODEL)  # the default --model is the bundled file
-    dt, dr = grasp_error(np.array(result["grasps"][0]["T_cam_grasp"]), query.T_cam_grasp)
-    assert dt < 0.05 and dr < 15
     assert png.stat().st_size > 0
+
+    # The extras-free command's grasps are the library's, computed here with everything
+    # installed on the same files (the bundled model's transfer accuracy: tests/test_propose.py).
+    model = load_model(BUNDLED_MODEL)
+    fingerprint = model_fingerprint(BUNDLED_MODEL)
+    with ExperienceDB.open(tmp_path / "db", model_fingerprint=fingerprint, readonly=True) as db:
+        expected = GraspProposer(model, db, k=10).propose(query.depth, query.mask, K.K)
+    assert len(result["grasps"]) == len(expected.clusters)
+    for got, want in zip(result["grasps"], expected.clusters, strict=True):
+        np.testing.assert_allclose(got["T_cam_grasp"], want.T_cam_grasp, rtol=0, atol=1e-12)
