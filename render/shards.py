@@ -11,8 +11,9 @@ Layout of ``shards/NNNNN.zip`` (format version ``FORMAT``):
 
 ZIP stores a CRC-32 per member, so a damaged file is detected on read. A writer fills
 ``NNNNN.zip.tmp-<host>-<pid>`` (render.tempfiles, through render.ziparchive) and renames it
-into place after an fsync: a shard file that exists is complete. Every member carries the same fixed time
-(``ZIP_TIME``), so a shard's bytes are a function of its samples alone, not of when it was written.
+into place after an fsync: a shard file that exists is complete. Every member carries the same
+fixed time (``ZIP_TIME``), so a shard's bytes are a function of its samples alone, not of when it
+was written.
 """
 
 from __future__ import annotations
