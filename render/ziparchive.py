@@ -11,15 +11,16 @@ them.
 from __future__ import annotations
 
 import struct
+import zipfile
 import zlib
 from typing import BinaryIO
 
-LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")  # zipfile.structFileHeader
-CENTRAL_HEADER = struct.Struct("<4s4B4HL2L5H2L")  # zipfile.structCentralDir
-END_RECORD = struct.Struct("<4s4H2LH")  # zipfile.structEndArchive
-VERSION = 20  # "version needed to extract" of stored and deflated members (ZIP 2.0)
-UNIX = 3  # "version made by" host system
-STORED, DEFLATED = 0, 8  # compression methods (zipfile.ZIP_STORED, ZIP_DEFLATED)
+# zipfile's own record layouts, signatures and method codes.
+LOCAL_HEADER = struct.Struct(zipfile.structFileHeader)
+CENTRAL_HEADER = struct.Struct(zipfile.structCentralDir)
+END_RECORD = struct.Struct(zipfile.structEndArchive)
+VERSION = zipfile.DEFAULT_VERSION  # 20: "version needed to extract" of stored, deflated members
+UNIX = 3  # "version made by" host system (zipfile's on anything but Windows)
 PERMISSIONS = 0o644 << 16  # external attributes: a regular file, rw-r--r--
 MAX_MEMBERS = 0xFFFF  # beyond these an archive needs ZIP64, which this writer does not write
 MAX_BYTES = 0xFFFFFFFF
@@ -50,7 +51,7 @@ class ZipArchiveWriter:
         self.fp = fp
         self.time, self.date = dos_time(date_time)
         self.level = compress_level
-        self.method = DEFLATED if compress_level > 0 else STORED
+        self.method = zipfile.ZIP_DEFLATED if compress_level > 0 else zipfile.ZIP_STORED
         self.offset = 0
         self.central: list[bytes] = []
 
@@ -58,7 +59,7 @@ class ZipArchiveWriter:
         """One member ``name`` (ASCII) holding ``data``."""
         crc = zlib.crc32(data)
         size = len(data)
-        if self.method == DEFLATED:
+        if self.method == zipfile.ZIP_DEFLATED:
             deflate = zlib.compressobj(self.level, zlib.DEFLATED, -15)
             data = deflate.compress(data) + deflate.flush()
         encoded = name.encode("ascii")
@@ -71,11 +72,11 @@ class ZipArchiveWriter:
         # version needed, reserved, flags, then what both headers say of the member
         common = (VERSION, 0, 0, self.method, self.time, self.date, crc, len(data), size)
         common += (len(encoded),)
-        self.fp.write(LOCAL_HEADER.pack(b"PK\x03\x04", *common, 0) + encoded + data)
+        self.fp.write(LOCAL_HEADER.pack(zipfile.stringFileHeader, *common, 0) + encoded + data)
         # made by (version, host); no extra field, comment, disk number or internal attributes
         made_by = (VERSION, UNIX)
         entry = CENTRAL_HEADER.pack(
-            b"PK\x01\x02", *made_by, *common, 0, 0, 0, 0, PERMISSIONS, self.offset
+            zipfile.stringCentralDir, *made_by, *common, 0, 0, 0, 0, PERMISSIONS, self.offset
         )
         self.central.append(entry + encoded)
         self.offset += member
@@ -86,5 +87,7 @@ class ZipArchiveWriter:
         if self.offset + len(directory) > MAX_BYTES:
             raise ZipTooLarge("the archive's central directory would end beyond 4 GiB")
         count = len(self.central)
-        end = END_RECORD.pack(b"PK\x05\x06", 0, 0, count, count, len(directory), self.offset, 0)
+        end = END_RECORD.pack(
+            zipfile.stringEndArchive, 0, 0, count, count, len(directory), self.offset, 0
+        )
         self.fp.write(directory + end)
