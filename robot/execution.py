@@ -17,8 +17,8 @@ A trial (``execute_grasp``), as on the real robot (docs/design.md section 6):
 
 Outcome reasons: 'success'; 'unreachable' (IK failed for a pose on the way); 'collision' (the
 robot touches the table, or pushes the object more than ``push_tolerance`` before closing);
-'missed' (the pads closed to within ``missed_gap``); 'slipped' (the object is not off the table at
-the end of the hold); 'unstable' (NaN or a MuJoCo instability warning); 'error' (anything else
+'missed' (the hand closed without both pads on the object); 'slipped' (the object is not off the
+table, or not between both pads, at the end of the hold); 'unstable' (NaN or a MuJoCo instability warning); 'error' (anything else
 that went wrong inside, with the exception in ``detail``). ``execute_grasp`` never raises for a
 bad grasp. Nothing moves the object but contact forces. ``check_grasp`` runs step 1 alone (no
 simulation) and says whether a grasp is feasible, or why not.
@@ -70,7 +70,6 @@ class ExecutionConfig:
         lift_height: how far the arm lift joint raises the hand.
         lift_speed: arm lift speed during the lift.
         hold_time: how long the lifted object is held before judging.
-        missed_gap: pad gap at or below which the hand closed on nothing.
         lifted_clearance: lowest point of the object above the table for a success.
         push_tolerance: object displacement before closing that counts as a collision.
         check_every: physics steps between contact / stability checks.
@@ -93,7 +92,6 @@ class ExecutionConfig:
     lift_height: float = 0.05
     lift_speed: float = 0.1
     hold_time: float = 1.0
-    missed_gap: float = 0.004
     lifted_clearance: float = 0.02
     push_tolerance: float = 0.015
     check_every: int = 5
@@ -165,6 +163,25 @@ def _contacts_between(
         for k, (g0, g1) in enumerate(geoms)
         if hits[k]
     ]
+
+
+def pads_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
+    """Whether the (left, right) finger pads touch the object in ``data``'s current contacts.
+
+    This, not the pads' gap, tells a grasp from an empty close: a mug's or bowl's wall is 3-5 mm
+    thick, so a firm pinch of it leaves the pads 1-4 mm apart (they sink into it a little)."""
+    n = data.ncon
+    if n == 0:
+        return False, False
+    geoms = np.asarray(data.contact.geom[:n])
+    on_object = np.isin(geoms, scene.object_geoms)
+    touching = []
+    for pad in scene.hsr.pad_geom_ids:
+        is_pad = geoms == pad
+        touching.append(
+            bool(((is_pad[:, 0] & on_object[:, 1]) | (is_pad[:, 1] & on_object[:, 0])).any())
+        )
+    return touching[0], touching[1]
 
 
 def hand_collides(scene: Scene, qpos: np.ndarray) -> bool:
@@ -424,6 +441,15 @@ class _Trial:
         mujoco.mj_forward(self.model, self.data)
         return self.hsr.finger_gap(self.data)
 
+    def _pads(self) -> str:
+        """Which pads touch the object now, in words."""
+        left, right = pads_touching(self.scene, self.data)
+        if left and right:
+            return "both pads on the object"
+        if left or right:
+            return f"only the {'left' if left else 'right'} pad on the object"
+        return "neither pad on the object"
+
     def _timed(self, name: str, fn: Callable[..., _Result], *args: object) -> _Result:
         t0, sim0 = time.perf_counter(), self.data.time
         try:
@@ -444,8 +470,10 @@ class _Trial:
             self._timed("approach", self._drive, approach[1:], cfg.approach_speed, "the approach")
             self.checking_push = False  # from here on the object is meant to move
             gap = self._timed("close", self._close)
-            if gap <= cfg.missed_gap:
-                raise TrialAbort("missed", f"the fingers closed to {gap * 1e3:.1f} mm")
+            if not all(pads_touching(self.scene, self.data)):
+                raise TrialAbort(
+                    "missed", f"the fingers closed to {gap * 1e3:.1f} mm, {self._pads()}"
+                )
             z0 = self.scene.object_pose()[2, 3]
             lift = self.target.copy()
             i = WHOLE_BODY_JOINTS.index("arm_lift_joint")
@@ -457,7 +485,7 @@ class _Trial:
             gap = self.hsr.finger_gap(self.data)
             lifted = float(self.scene.object_pose()[2, 3] - z0)
             clearance = self.scene.object_height_above_table()
-            if gap > cfg.missed_gap and clearance >= cfg.lifted_clearance:
+            if all(pads_touching(self.scene, self.data)) and clearance >= cfg.lifted_clearance:
                 reason, detail, ok = (
                     "success",
                     f"held {clearance * 1e3:.0f} mm above the table",
@@ -465,7 +493,10 @@ class _Trial:
                 )
             else:
                 reason, ok = "slipped", False
-                detail = f"object {clearance * 1e3:.0f} mm above the table, pads {gap * 1e3:.1f} mm apart"
+                detail = (
+                    f"object {clearance * 1e3:.0f} mm above the table, pads {gap * 1e3:.1f} mm "
+                    f"apart, {self._pads()}"
+                )
         except TrialAbort as abort:
             reason, detail, ok = abort.reason, abort.detail, False
         if np.isfinite(self.data.qpos).all():

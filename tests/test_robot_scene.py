@@ -13,7 +13,7 @@ import pytest
 
 from render.objects import make_procedural
 from robot import hsr as hsr_module
-from robot.execution import check_grasp, execute_grasp, hand_collides
+from robot.execution import check_grasp, execute_grasp, hand_collides, pads_touching
 from robot.hsr import HEAD_CAMERA_K, HSR, HSR_XML, MAX_OPENING, WHOLE_BODY_JOINTS
 from robot.ik import WholeBodyIK
 from robot.scene import SCENE_XML, Scene, SceneConfig, apply_config
@@ -315,8 +315,25 @@ def test_an_empty_close_reads_as_missed(scene, can):
     outcome = execute_grasp(scene, T, width)
     assert not outcome.success
     assert outcome.reason == "missed", outcome
+    assert "neither pad on the object" in outcome.detail
     assert outcome.finger_gap_m <= 0.004
     assert abs(scene.object_height_above_table()) < 5e-3  # the can was left alone
+
+
+def test_a_pinch_of_a_thin_rim_is_held_though_the_pads_end_closer_than_its_wall():
+    """A cup's 3.4 mm wall pinched at the rim (its annotated rim grasp): the pads sink into the
+    wall, so their gap ends below the wall's thickness, and the cup is held through the lift.
+    Judging by contacts, not by the gap, keeps such grasps from reading as empty closes."""
+    cup = make_procedural("cup", 0, seed=0)
+    wall = cup.params["wall_thickness"]
+    rim = next(g for g in cup.grasps if g.kind == "top" and g.width < 0.03)
+    with Scene(cup, seed=0) as scene:
+        scene.reset(0)
+        outcome = execute_grasp(scene, scene.rest_pose @ rim.T_obj_grasp, rim.width)
+        assert outcome.success, outcome
+        assert 0.0 < outcome.finger_gap_m < wall
+        assert outcome.lifted_m > 0.03
+        assert pads_touching(scene, scene.data) == (True, True)
 
 
 def test_bad_grasps_become_outcomes_not_exceptions(scene):
