@@ -10,8 +10,9 @@ import pytest
 from conftest import REPO
 
 from configs.loader import load_config
-from dgcmjax.training.loop import ensure_dataset, train
+from dgcmjax.training.loop import data_config_of, ensure_dataset, train
 from dgcmjax.training.train_step import TrainingError
+from render.generate import check_config
 from render.pairs import is_positive_pair
 
 SMOKE = REPO / "configs" / "train" / "smoke.py"
@@ -198,6 +199,19 @@ def test_resumed_run_follows_the_uninterrupted_trajectory(smoke_data, tmp_path):
     )
     np.testing.assert_array_equal(stored["params/geometry/stem/kernel"], kernel)
     assert any(k.startswith("batch_stats/") for k in stored)
+
+
+@pytest.mark.parametrize(
+    "path", sorted((REPO / "configs" / "train").glob("[!_]*.py")), ids=lambda p: p.stem
+)
+def test_every_training_config_names_data_its_model_can_take(path):
+    data = data_config_of(load_config(path, []))
+    check_config(data)  # raises ConfigError on a field it cannot render
+
+
+def test_a_model_and_data_of_other_crop_sizes_are_refused():
+    with pytest.raises(TrainingError, match="64 px crops but the model takes 128 px"):
+        data_config_of(load_config(SMOKE, ["--config.model.crop_size=128"]))
 
 
 def test_another_config_in_a_workdir_is_refused(smoke_data, tmp_path):

@@ -40,11 +40,12 @@ def dataset_dir(config: ml_collections.ConfigDict, workdir: Path) -> Path:
     return workdir / "data"
 
 
-def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
-    """Open the run's dataset, generating it first (render.generate) when it is absent."""
-    from render.generate import generate
+def data_config_of(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The data config a training config names (with its overrides), checked against the model.
 
-    root = dataset_dir(config, workdir)
+    Raises:
+        TrainingError: the data's crop size is not the model's.
+    """
     data_config = load_config(REPO / config.data.config, list(config.data.overrides))
     if data_config.crop_size != config.model.crop_size:
         raise TrainingError(
@@ -52,6 +53,15 @@ def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
             f"{config.model.crop_size} px: set data.overrides ('--config.crop_size=...') or "
             "model.crop_size to agree"
         )
+    return data_config
+
+
+def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
+    """Open the run's dataset, generating it first (render.generate) when it is absent."""
+    from render.generate import generate
+
+    root = dataset_dir(config, workdir)
+    data_config = data_config_of(config)
     try:
         return open_dataset(root)
     except DatasetError:  # absent or unfinished: generate (resumes an unfinished one)
