@@ -17,8 +17,8 @@ A trial (``execute_grasp``), as on the real robot (docs/design.md section 6):
 
 Outcome reasons: 'success'; 'unreachable' (IK failed for a pose on the way); 'collision' (the
 robot touches the table, or pushes the object more than ``push_tolerance`` before closing);
-'missed' (the hand closed without both pads on the object); 'slipped' (the object is not off the
-table, or not between both pads, at the end of the hold); 'unstable' (NaN or a MuJoCo instability warning); 'error' (anything else
+'missed' (the hand closed without both fingers on the object); 'slipped' (the object is not off
+the table, or not touched by both fingers, at the end of the hold); 'unstable' (NaN or a MuJoCo instability warning); 'error' (anything else
 that went wrong inside, with the exception in ``detail``). ``execute_grasp`` never raises for a
 bad grasp. Nothing moves the object but contact forces. ``check_grasp`` runs step 1 alone (no
 simulation) and says whether a grasp is feasible, or why not.
@@ -165,21 +165,24 @@ def _contacts_between(
     ]
 
 
-def pads_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
-    """Whether the (left, right) finger pads touch the object in ``data``'s current contacts.
+def fingers_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
+    """Whether the (left, right) fingers, pad or link, touch the object in ``data``'s contacts.
 
     This, not the pads' gap, tells a grasp from an empty close: a mug's or bowl's wall is 3-5 mm
-    thick, so a firm pinch of it leaves the pads 1-4 mm apart (they sink into it a little)."""
+    thick, so a firm pinch of it leaves the pads 1-4 mm apart (they sink into it a little). A
+    finger counts by any of its geoms: a mug may end squeezed between one pad and the other
+    finger's link."""
     n = data.ncon
     if n == 0:
         return False, False
     geoms = np.asarray(data.contact.geom[:n])
     on_object = np.isin(geoms, scene.object_geoms)
+    body = scene.model.geom_bodyid
     touching = []
     for pad in scene.hsr.pad_geom_ids:
-        is_pad = geoms == pad
+        finger = body[geoms] == body[pad]
         touching.append(
-            bool(((is_pad[:, 0] & on_object[:, 1]) | (is_pad[:, 1] & on_object[:, 0])).any())
+            bool(((finger[:, 0] & on_object[:, 1]) | (finger[:, 1] & on_object[:, 0])).any())
         )
     return touching[0], touching[1]
 
@@ -441,14 +444,14 @@ class _Trial:
         mujoco.mj_forward(self.model, self.data)
         return self.hsr.finger_gap(self.data)
 
-    def _pads(self) -> str:
-        """Which pads touch the object now, in words."""
-        left, right = pads_touching(self.scene, self.data)
+    def _fingers(self) -> str:
+        """Which fingers touch the object now, in words."""
+        left, right = fingers_touching(self.scene, self.data)
         if left and right:
-            return "both pads on the object"
+            return "both fingers on the object"
         if left or right:
-            return f"only the {'left' if left else 'right'} pad on the object"
-        return "neither pad on the object"
+            return f"only the {'left' if left else 'right'} finger on the object"
+        return "neither finger on the object"
 
     def _timed(self, name: str, fn: Callable[..., _Result], *args: object) -> _Result:
         t0, sim0 = time.perf_counter(), self.data.time
@@ -470,9 +473,9 @@ class _Trial:
             self._timed("approach", self._drive, approach[1:], cfg.approach_speed, "the approach")
             self.checking_push = False  # from here on the object is meant to move
             gap = self._timed("close", self._close)
-            if not all(pads_touching(self.scene, self.data)):
+            if not all(fingers_touching(self.scene, self.data)):
                 raise TrialAbort(
-                    "missed", f"the fingers closed to {gap * 1e3:.1f} mm, {self._pads()}"
+                    "missed", f"the fingers closed to {gap * 1e3:.1f} mm, {self._fingers()}"
                 )
             z0 = self.scene.object_pose()[2, 3]
             lift = self.target.copy()
@@ -485,7 +488,7 @@ class _Trial:
             gap = self.hsr.finger_gap(self.data)
             lifted = float(self.scene.object_pose()[2, 3] - z0)
             clearance = self.scene.object_height_above_table()
-            if all(pads_touching(self.scene, self.data)) and clearance >= cfg.lifted_clearance:
+            if all(fingers_touching(self.scene, self.data)) and clearance >= cfg.lifted_clearance:
                 reason, detail, ok = (
                     "success",
                     f"held {clearance * 1e3:.0f} mm above the table",
@@ -495,7 +498,7 @@ class _Trial:
                 reason, ok = "slipped", False
                 detail = (
                     f"object {clearance * 1e3:.0f} mm above the table, pads {gap * 1e3:.1f} mm "
-                    f"apart, {self._pads()}"
+                    f"apart, {self._fingers()}"
                 )
         except TrialAbort as abort:
             reason, detail, ok = abort.reason, abort.detail, False

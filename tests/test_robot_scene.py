@@ -13,7 +13,7 @@ import pytest
 
 from render.objects import make_procedural
 from robot import hsr as hsr_module
-from robot.execution import check_grasp, execute_grasp, hand_collides, pads_touching
+from robot.execution import check_grasp, execute_grasp, fingers_touching, hand_collides
 from robot.hsr import HEAD_CAMERA_K, HSR, HSR_XML, MAX_OPENING, WHOLE_BODY_JOINTS
 from robot.ik import WholeBodyIK
 from robot.scene import SCENE_XML, Scene, SceneConfig, apply_config
@@ -315,7 +315,7 @@ def test_an_empty_close_reads_as_missed(scene, can):
     outcome = execute_grasp(scene, T, width)
     assert not outcome.success
     assert outcome.reason == "missed", outcome
-    assert "neither pad on the object" in outcome.detail
+    assert "neither finger on the object" in outcome.detail
     assert outcome.finger_gap_m <= 0.004
     assert abs(scene.object_height_above_table()) < 5e-3  # the can was left alone
 
@@ -333,7 +333,7 @@ def test_a_pinch_of_a_thin_rim_is_held_though_the_pads_end_closer_than_its_wall(
         assert outcome.success, outcome
         assert 0.0 < outcome.finger_gap_m < wall
         assert outcome.lifted_m > 0.03
-        assert pads_touching(scene, scene.data) == (True, True)
+        assert fingers_touching(scene, scene.data) == (True, True)
 
 
 def test_bad_grasps_become_outcomes_not_exceptions(scene):
