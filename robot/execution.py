@@ -15,13 +15,13 @@ A trial (``execute_grasp``), as on the real robot (docs/design.md section 6):
    fingers squeeze and stop on the object;
 5. lift the arm lift joint by ``lift_height`` (5 cm) and hold (1 s).
 
-Outcome reasons: 'success'; 'unreachable' (IK failed for a pose on the way); 'collision' (the
-robot touches the table, or pushes the object more than ``push_tolerance`` before closing);
-'missed' (the hand closed without both fingers on the object); 'slipped' (the object is not off
-the table, or not touched by both fingers, at the end of the hold); 'unstable' (NaN or a MuJoCo instability warning); 'error' (anything else
-that went wrong inside, with the exception in ``detail``). ``execute_grasp`` never raises for a
-bad grasp. Nothing moves the object but contact forces. ``check_grasp`` runs step 1 alone (no
-simulation) and says whether a grasp is feasible, or why not.
+Outcome reasons: 'success'; 'unreachable' (IK failed for a pose on the way); 'collision' (the robot
+touches the table, or pushes the object more than ``push_tolerance`` before closing); 'missed' (the
+hand closed without both fingers on the object); 'slipped' (the object is not off the table, or not
+touched by both fingers, at the end of the hold); 'unstable' (NaN or a MuJoCo instability warning);
+'error' (anything else that went wrong inside, with the exception in ``detail``). ``execute_grasp``
+never raises for a bad grasp. Nothing moves the object but contact forces. ``check_grasp`` runs
+step 1 alone (no simulation) and says whether a grasp is feasible, or why not.
 
 Units: metres, radians, seconds; poses (4, 4) ``T_world_grasp`` in the gripper frame of
 docs/design.md section 2 (z approach, x closing), which is the frame of ``grasp_site``.
