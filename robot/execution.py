@@ -172,19 +172,16 @@ def fingers_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
     thick, so a firm pinch of it leaves the pads 1-4 mm apart (they sink into it a little). A
     finger counts by any of its geoms: a mug may end squeezed between one pad and the other
     finger's link."""
-    n = data.ncon
-    if n == 0:
-        return False, False
-    geoms = np.asarray(data.contact.geom[:n])
+    geoms = np.asarray(data.contact.geom[: data.ncon])
     on_object = np.isin(geoms, scene.object_geoms)
-    body = scene.model.geom_bodyid
-    touching = []
-    for pad in scene.hsr.pad_geom_ids:
-        finger = body[geoms] == body[pad]
-        touching.append(
-            bool(((finger[:, 0] & on_object[:, 1]) | (finger[:, 1] & on_object[:, 0])).any())
-        )
-    return touching[0], touching[1]
+    bodies = scene.model.geom_bodyid[geoms]
+
+    def touches(pad: int) -> bool:
+        finger = bodies == scene.model.geom_bodyid[pad]  # (ncon, 2): a geom of the pad's body
+        return bool(((finger[:, 0] & on_object[:, 1]) | (finger[:, 1] & on_object[:, 0])).any())
+
+    left, right = scene.hsr.pad_geom_ids
+    return touches(left), touches(right)
 
 
 def hand_collides(scene: Scene, qpos: np.ndarray) -> bool:
