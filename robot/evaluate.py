@@ -75,9 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     rest, overrides = split_overrides(list(argv))
     args = parser().parse_args(rest)
+    from robot.experiments.records import transfer_settings
+
     try:
         config = load_config(args.config, overrides)
-    except ConfigError as error:
+        transfer_settings(config)  # a bad value is named before any work is done
+    except (ConfigError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     from robot.experiments.incremental import run_incremental

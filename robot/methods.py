@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dgcmjax.experience.transfer import DEFAULT_SETTINGS, TransferSettings
 from render.preprocess import surface_normals
 from robot.baselines import Candidate, antipodal_grasps, heightmap_grasps
 from robot.fusion import fuse_union
@@ -70,10 +71,10 @@ class DgcmMethod:
 
     name = "dgcm"
 
-    def __init__(self, model, store) -> None:
+    def __init__(self, model, store, settings: TransferSettings = DEFAULT_SETTINGS) -> None:
         from dgcmjax.experience.proposer import GraspProposer
 
-        self.proposer = GraspProposer(model, store)
+        self.proposer = GraspProposer(model, store, settings=settings)
         self.last = None  # the last ProposalResult (raw proposals for fusion, drawing)
 
     def propose(self, observation: Observation, rng: np.random.Generator) -> Proposals:
@@ -191,18 +192,20 @@ class FirstProposing:
         return proposals
 
 
-def make_method(name: str, model=None, store=None):
+def make_method(name: str, model=None, store=None, settings: TransferSettings = DEFAULT_SETTINGS):
     """The method ``name`` (one of ``METHODS``, or several joined by commas: the first of them
     that proposes anything, :class:`FirstProposing`); ``dgcm`` and ``fused`` need a model and
-    store."""
+    store, and transfer grasps with ``settings``."""
     if "," in name:
-        return FirstProposing(make_method(n.strip(), model, store) for n in name.split(","))
+        return FirstProposing(
+            make_method(n.strip(), model, store, settings) for n in name.split(",")
+        )
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
     if name in ("dgcm", "fused") and (model is None or store is None):
         raise ValueError(f"method {name!r} needs a model (--model) and an experience database")
     if name == "dgcm":
-        return DgcmMethod(model, store)
+        return DgcmMethod(model, store, settings)
     if name == "fused":
-        return FusedMethod(DgcmMethod(model, store))
+        return FusedMethod(DgcmMethod(model, store, settings))
     return AntipodalMethod() if name == "antipodal" else HeightmapMethod()

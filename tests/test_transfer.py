@@ -20,6 +20,7 @@ from dgcmjax.experience.transfer import (
     kabsch,
     opening_width,
     roi_mask,
+    roi_weights,
     transfer_grasp,
     trimmed_kabsch,
     view_points,
@@ -166,6 +167,35 @@ def test_kabsch_and_its_trimmed_form_recover_a_rotation():
     assert grasp_distance(pose(kabsch(source, noisy), 0), pose(R, 0))[1] > 1.0
     R_trim = trimmed_kabsch(source, noisy, trim=0.2)
     assert grasp_distance(pose(R_trim, 0), pose(R, 0))[1] < 0.01
+
+
+def test_weighted_kabsch_is_kabsch_on_pairs_repeated_by_their_weights():
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(40, 3))
+    target = source @ Rotation.random(random_state=3).as_matrix().T + rng.normal(0, 0.3, (40, 3))
+    weights = rng.integers(1, 5, size=40)
+    repeated = np.repeat(np.arange(40), weights)
+    np.testing.assert_allclose(
+        kabsch(source, target, weights), kabsch(source[repeated], target[repeated]), atol=1e-10
+    )
+    np.testing.assert_allclose(
+        trimmed_kabsch(source, target, 0.0, weights=np.ones(40)), kabsch(source, target), atol=1e-12
+    )
+
+
+def test_roi_weights_give_the_roi_its_share_and_the_roi_alone_at_one():
+    matched = np.zeros(50, dtype=bool)
+    matched[:5] = True
+    w = roi_weights(matched, 0.5)
+    assert w[matched].sum() == pytest.approx(0.5) and w[~matched].sum() == pytest.approx(0.5)
+    assert roi_weights(matched, None) is None and roi_weights(np.ones(5, bool), 0.5) is None
+    rng = np.random.default_rng(4)
+    source, target = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    np.testing.assert_allclose(
+        kabsch(source, target, roi_weights(matched, 1.0)),
+        kabsch(source[matched], target[matched]),
+        atol=1e-10,
+    )
 
 
 def _slab(x0: float, x1: float, n: int = 50) -> np.ndarray:

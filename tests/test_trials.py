@@ -13,12 +13,24 @@ from robot.experiments.prior_experience import (
     observe_on_table,
     success_recorder,
 )
-from robot.experiments.records import protocol_objects
+from robot.experiments.records import protocol_objects, transfer_settings
 from robot.methods import DgcmMethod, IncrementalMethod, make_method
 from robot.scene import Scene
 from robot.trial import run_trial
 
 SMOKE = REPO / "configs" / "trials" / "smoke.py"
+
+
+def test_the_transfer_share_comes_from_the_config_and_a_bad_one_stops_the_command(tmp_path, capsys):
+    from configs.loader import load_config
+
+    assert transfer_settings(load_config(SMOKE, [])).roi_share == 0.5
+    none = load_config(SMOKE, ["--config.transfer_roi_share=None"])
+    assert transfer_settings(none).roi_share is None
+    out = tmp_path / "never"
+    args = ["semantic", "--config", str(SMOKE), "--out", str(out), "--config.transfer_roi_share=2"]
+    assert evaluate.main(args) == 2
+    assert "transfer_roi_share" in capsys.readouterr().err and not out.exists()
 
 
 def test_trials_write_a_table_and_resume_without_redoing(tmp_path):

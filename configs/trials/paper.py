@@ -16,6 +16,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.library_seed = 0  # procedural library seed (the bundled model's data used 0)
     c.seed = 0  # trial seeds derive from it
     c.depth_noise = True  # head-camera views through the sensor model (robot/sensor.py)
+    # Share of a grasp transfer's rotation fit that the correspondences between the fingers
+    # carry (None: all correspondences weigh the same; dgcmjax.experience.transfer).
+    c.transfer_roi_share = 0.5
     c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)

@@ -12,7 +12,9 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    on metres, each side de-normalised with its own view's eq. 1 (on the normalised values it is
    not a rotation when the views' extents differ), and on all the object's correspondences
    rather than the ROI's (a top grasp's ROI is a thin strip whose orientation noisy predictions
-   fix poorly). ``TransferSettings(rotation_region='roi')`` restores the paper's.
+   fix poorly), the ROI's carrying half the weight (a handle's few pixels fix a mug's turn
+   about its axis, which its body leaves free). ``TransferSettings(rotation_region='roi')``
+   restores the paper's.
 3. Translation: the difference of the mid-range centres ((max + min) / 2, as eq. 1) of the two
    corresponding ROI point sets, in metres, after the rotation.
 4. ICP (Open3D, point-to-point) of e's ROI points onto i's object points, from that start. On a
@@ -136,30 +138,53 @@ def view_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.ndarra
     return backproject(np.where(keep, depth, 0), K)[keep]
 
 
-def kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation R minimising ``sum ||R (s - s̄) - (t - t̄)||²`` over (N, 3) pairs."""
-    s = source - source.mean(axis=0)
-    t = target - target.mean(axis=0)
-    U, _, Vt = np.linalg.svd(s.T @ t)
+def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(3, 3) rotation R minimising ``sum w ||R (s - s̄) - (t - t̄)||²`` over (N, 3) pairs, with
+    (N,) non-negative ``weights`` (all equal when None) and s̄, t̄ the weighted means."""
+    if weights is None:
+        s, t = source - source.mean(axis=0), target - target.mean(axis=0)
+        H = s.T @ t
+    else:
+        w = np.asarray(weights, np.float64) / np.sum(weights)
+        s, t = source - w @ source, target - w @ target
+        H = (s * w[:, None]).T @ t
+    U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
 
 
 def trimmed_kabsch(
-    source: np.ndarray, target: np.ndarray, trim: float, rounds: int = 3
+    source: np.ndarray,
+    target: np.ndarray,
+    trim: float,
+    rounds: int = 3,
+    weights: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Kabsch refitted ``rounds`` times on the pairs whose residual is below the
-    ``1 - trim`` quantile (robust to a fraction ``trim`` of wrong correspondences)."""
+    """:func:`kabsch` refitted ``rounds`` times on the pairs whose residual is below the
+    ``1 - trim`` quantile (robust to a fraction ``trim`` of wrong correspondences); (N,)
+    ``weights`` as there."""
     keep = np.ones(len(source), dtype=bool)
-    R = kabsch(source, target)
+    R = kabsch(source, target, weights)
     for _ in range(rounds if trim > 0 else 0):
-        s, t = source[keep], target[keep]
-        residual = np.linalg.norm(
-            (source - s.mean(axis=0)) @ R.T - (target - t.mean(axis=0)), axis=1
-        )
+        if weights is None:
+            s_mean, t_mean = source[keep].mean(axis=0), target[keep].mean(axis=0)
+        else:
+            w = weights * keep / np.sum(weights * keep)
+            s_mean, t_mean = w @ source, w @ target
+        residual = np.linalg.norm((source - s_mean) @ R.T - (target - t_mean), axis=1)
         keep = residual <= np.quantile(residual, 1 - trim)
-        R = kabsch(source[keep], target[keep])
+        R = kabsch(source[keep], target[keep], None if weights is None else weights[keep])
     return R
+
+
+def roi_weights(matched: np.ndarray, share: float | None) -> np.ndarray | None:
+    """(N,) weights giving the (N,) bool ``matched`` correspondences ``share`` of the total and
+    the others the rest, each group's equally; None (all equal) when ``share`` is None or one
+    group is empty."""
+    m = int(matched.sum())
+    if share is None or m in (0, len(matched)):
+        return None
+    return np.where(matched, share / m, (1.0 - share) / (len(matched) - m))
 
 
 def midrange(points: np.ndarray) -> np.ndarray:
@@ -233,6 +258,10 @@ class TransferSettings:
         theta_c: ROI correspondence threshold, VD-NOC units (paper: 0.3).
         rotation_region: 'object' fits the rotation on all the input's correspondences,
             'roi' on the ROI's only (the paper).
+        roi_share: with 'object', the share of the rotation fit's weight that the ROI's
+            correspondences carry (the rest share the remainder); None weighs every
+            correspondence the same. A handle is a few per cent of a mug's pixels, and the
+            body, a surface of revolution, leaves the turn about its axis to them.
         trim: fraction of worst correspondences dropped while fitting the rotation (refitted
             three times).
         icp_mode: 'translation' keeps the correspondences' rotation and takes the position ICP
@@ -244,6 +273,7 @@ class TransferSettings:
 
     theta_c: float = THETA_C
     rotation_region: str = "object"
+    roi_share: float | None = 0.5
     trim: float = 0.2
     icp_mode: str = "translation"
     icp_distance: float = 0.01
@@ -255,6 +285,8 @@ class TransferSettings:
             raise ValueError(
                 f"rotation_region must be 'object' or 'roi', got {self.rotation_region!r}"
             )
+        if self.roi_share is not None and not 0.0 <= self.roi_share <= 1.0:
+            raise ValueError(f"roi_share must lie in [0, 1] or be None, got {self.roi_share}")
         if self.icp_mode not in ("translation", "full", "none"):
             raise ValueError(
                 f"icp_mode must be 'translation', 'full' or 'none', got {self.icp_mode!r}"
@@ -293,7 +325,8 @@ def align_experience(
     e = experience
     corresponding = from_vdnoc(values, e.vdnoc_center, e.vdnoc_extent)  # (N, 3) in e, metres
     if settings.rotation_region == "object":
-        R = trimmed_kabsch(corresponding, object_points, settings.trim)
+        weights = roi_weights(matched, settings.roi_share)
+        R = trimmed_kabsch(corresponding, object_points, settings.trim, weights=weights)
     else:
         R = trimmed_kabsch(corresponding[matched], object_points[matched], settings.trim)
     t = midrange(object_points[matched]) - midrange(corresponding[matched] @ R.T)

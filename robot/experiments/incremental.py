@@ -19,7 +19,7 @@ from robot.experiments.prior_experience import (
     prior_experience,
     success_recorder,
 )
-from robot.experiments.records import RecordLog, protocol_objects
+from robot.experiments.records import RecordLog, protocol_objects, transfer_settings
 from robot.experiments.trials import trial_seed
 from robot.methods import make_method
 from robot.scene import Scene
@@ -69,7 +69,9 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         if len(db) == 0:
             db.import_file(snapshot)
         baseline = make_method(config.incremental_baseline)
-        method = IncrementalMethod(DgcmMethod(model, db), baseline, config.switch_distance)
+        method = IncrementalMethod(
+            DgcmMethod(model, db, transfer_settings(config)), baseline, config.switch_distance
+        )
 
         scene = Scene(obj)
         successes: list[bool] = []

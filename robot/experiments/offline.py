@@ -12,7 +12,7 @@ from tqdm import tqdm
 from render.objects import ObjectModel
 from robot.experiments.plots import plot_offline
 from robot.experiments.prior_experience import annotated_view
-from robot.experiments.records import protocol_objects
+from robot.experiments.records import protocol_objects, transfer_settings
 from robot.scene import Scene
 from robot.segmentation import SegmentationError
 
@@ -67,14 +67,15 @@ def run_offline(
     model = load_model(model_path)
     objects = protocol_objects(config.offline_objects, config.target_instances, config.library_seed)
     per_object = table_views(objects, views, config.seed, noise=config.depth_noise)
+    settings = transfer_settings(config)
     curves: dict[str, dict[str, list]] = {}
     for database in ("same-class", "all"):
         curves[database] = {}
         for n in range(1, max_experiences + 1):
-            accuracy, _ = evaluate(model, per_object, n, database)
+            accuracy, _ = evaluate(model, per_object, n, database, settings)
             for name, value in accuracy.items():
                 curves[database].setdefault(name, []).append(value)
-    ids, matrix = transfer_matrix(model, per_object, 1)
+    ids, matrix = transfer_matrix(model, per_object, 1, settings)
     summary = {
         "experiences_per_instance": list(range(1, max_experiences + 1)),
         "accuracy": curves,

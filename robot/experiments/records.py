@@ -1,17 +1,20 @@
-"""The record log and success tables of the trial experiments: the protocol's objects, the
-append-only JSON-lines record log (a rerun resumes), the success table in the shape of the paper's
+"""The record log and success tables of the trial experiments: the protocol's objects and
+transfer settings, the append-only JSON-lines record log (a rerun resumes), the success table in the shape of the paper's
 Table 2 and the median seconds per trial stage."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+import ml_collections
 import numpy as np
 
+from dgcmjax.experience.transfer import DEFAULT_SETTINGS, TransferSettings
 from render.objects import ObjectModel, load_mesh_file, make_procedural
 from render.objects.spec import spec_items
 from robot.trial import TrialRecord
@@ -29,6 +32,18 @@ def protocol_objects(spec: str, instances: Sequence[int], seed: int) -> list[Obj
         else:
             objects.append(load_mesh_file(name, label))
     return objects
+
+
+def transfer_settings(config: ml_collections.ConfigDict) -> TransferSettings:
+    """The grasp-transfer settings of a trial config (its ``transfer_roi_share``).
+
+    Raises:
+        ValueError: a share outside [0, 1] (the message names the field).
+    """
+    try:
+        return dataclasses.replace(DEFAULT_SETTINGS, roi_share=config.transfer_roi_share)
+    except ValueError as error:
+        raise ValueError(f"--config.transfer_roi_share: {error}") from None
 
 
 # ------------------------------------------------------------------------------------ results

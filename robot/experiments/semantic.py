@@ -8,7 +8,7 @@ import numpy as np
 
 from render.camera import HSR_HEAD
 from robot.experiments.offline import table_views
-from robot.experiments.records import protocol_objects
+from robot.experiments.records import protocol_objects, transfer_settings
 
 
 def handle_visible(view, crop_size: int) -> bool:
@@ -75,7 +75,7 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     hidden = sum(taken - len(rows) for rows, taken in found)
     unused = sum(len(rows) - n - queries for rows in visible)
     used = [rows[: n + queries] for rows in visible]
-    accuracy, records = evaluate(model, used, n, "other-instances")
+    accuracy, records = evaluate(model, used, n, "other-instances", transfer_settings(config))
     near = [r["translation_error_m"] < 0.03 for r in records]
     on_handle = [a and r["rotation_error_deg"] < 15 for a, r in zip(near, records, strict=True)]
     return {

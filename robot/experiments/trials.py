@@ -14,7 +14,13 @@ from tqdm import tqdm
 
 from robot.experiments.candidate_log import CandidateLog
 from robot.experiments.prior_experience import load_model_and_store
-from robot.experiments.records import RecordLog, protocol_objects, stage_medians, success_table
+from robot.experiments.records import (
+    RecordLog,
+    protocol_objects,
+    stage_medians,
+    success_table,
+    transfer_settings,
+)
 from robot.experiments.video import write_gif
 from robot.methods import make_method
 from robot.scene import Scene
@@ -64,7 +70,7 @@ def run_trials(
     spec = objects or config.objects
     targets = protocol_objects(spec, config.target_instances, config.library_seed)
     model, store = load_model_and_store(config, method_name, model_path, out)
-    method = make_method(method_name, model, store)
+    method = make_method(method_name, model, store, transfer_settings(config))
     if log_candidates:
         method = CandidateLog(
             method, out / f"candidates-{method_name}.jsonl", config.max_candidates
