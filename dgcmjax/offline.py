@@ -59,7 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     ]
     settings = DEFAULT_SETTINGS
     if args.paper_transfer:
-        settings = TransferSettings(rotation_region="roi", trim=0.0, icp_mode="full")
+        settings = TransferSettings(
+            rotation_region="roi",
+            trim=0.0,
+            object_icp=False,
+            icp_mode="full",
+            agreement_distance=None,
+        )
     t0 = time.perf_counter()
     per_object = render_views(objects, args.views, args.seed)
     report: dict = {

@@ -1,5 +1,7 @@
 """Grasp transfer with an oracle decoder, rotated duplicates, clustering and fusion."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import BUNDLED_MODEL as BUNDLED
@@ -16,11 +18,13 @@ from dgcmjax.experience.clustering import (
 )
 from dgcmjax.experience.record import ROTATIONS_DEG, build_group, roll_about, rolled_depth
 from dgcmjax.experience.transfer import (
+    DEFAULT_SETTINGS,
     GraspProposal,
     kabsch,
     opening_width,
     roi_mask,
     roi_weights,
+    surface_agreement,
     transfer_grasp,
     trimmed_kabsch,
     view_points,
@@ -94,11 +98,18 @@ def test_oracle_transfer_recovers_the_grasp_under_new_pose_and_scale(mug_views):
         v[crop_i.mask] = to_vdnoc(
             oracle_vdnoc(input_view, (T_e, scale_e, roll)), e.vdnoc_center, e.vdnoc_extent
         )
-        proposal = transfer_grasp(crop_i.points, crop_i.mask, v, e, distance=0.5)
+        exact = dataclasses.replace(DEFAULT_SETTINGS, object_icp=False)
+        proposal = transfer_grasp(crop_i.points, crop_i.mask, v, e, 0.5, exact)
         assert isinstance(proposal, GraspProposal), proposal
         dt, dr = grasp_distance(proposal.T_cam_grasp, grasp_i)
         assert dt < 0.005 and dr < 2.0, (e.rotation_deg, dt, dr)
-        assert proposal.score == pytest.approx(np.exp(-0.5))
+        assert proposal.score == pytest.approx(np.exp(-0.5) * proposal.agreement)
+        assert 0.3 < proposal.agreement <= 1.0
+        # ICP of the whole object trusts the shape over the correspondences: across a 10 %
+        # scale change and views 46 degrees apart it turns exact ones by about 12 degrees,
+        # still within the offline metric (correspondences from the network are far looser).
+        refined = transfer_grasp(crop_i.points, crop_i.mask, v, e, 0.5)
+        assert grasp_is_correct(refined.T_cam_grasp, grasp_i), e.rotation_deg
         assert proposal.roi_input.sum() >= e.roi.sum() // 2
 
 
@@ -181,6 +192,18 @@ def test_weighted_kabsch_is_kabsch_on_pairs_repeated_by_their_weights():
     np.testing.assert_allclose(
         trimmed_kabsch(source, target, 0.0, weights=np.ones(40)), kabsch(source, target), atol=1e-12
     )
+
+
+def test_surface_agreement_counts_the_points_laid_within_the_distance():
+    u, v = np.meshgrid(np.linspace(0, 0.1, 11), np.linspace(0, 0.1, 11))
+    plane = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1)  # a 1 cm grid, z = 0
+    lift = np.eye(4)
+    lift[2, 3] = 0.003
+    assert surface_agreement(plane, plane, lift, 0.005) == 1.0
+    lift[2, 3] = 0.006
+    assert surface_agreement(plane, plane, lift, 0.005) == 0.0
+    half = plane[plane[:, 0] < 0.055]  # the six columns x <= 5 cm of eleven
+    assert surface_agreement(plane, half, np.eye(4), 0.005) == pytest.approx(66 / 121)
 
 
 def test_roi_weights_give_the_roi_its_share_and_the_roi_alone_at_one():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from conftest import BUNDLED_MODEL, REPO
 
+from dgcmjax.experience.transfer import DEFAULT_SETTINGS
 from render.objects import make_procedural
 from robot import evaluate
 from robot.experiments.prior_experience import (
@@ -24,9 +25,10 @@ SMOKE = REPO / "configs" / "trials" / "smoke.py"
 def test_the_transfer_share_comes_from_the_config_and_a_bad_one_stops_the_command(tmp_path, capsys):
     from configs.loader import load_config
 
-    assert transfer_settings(load_config(SMOKE, [])).roi_share == 0.5
-    none = load_config(SMOKE, ["--config.transfer_roi_share=None"])
-    assert transfer_settings(none).roi_share is None
+    assert transfer_settings(load_config(SMOKE, [])) == DEFAULT_SETTINGS
+    plain = ["--config.transfer_roi_share=None", "--config.transfer_object_icp=False"]
+    settings = transfer_settings(load_config(SMOKE, plain))
+    assert settings.roi_share is None and not settings.object_icp
     out = tmp_path / "never"
     args = ["semantic", "--config", str(SMOKE), "--out", str(out), "--config.transfer_roi_share=2"]
     assert evaluate.main(args) == 2

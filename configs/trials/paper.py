@@ -19,6 +19,7 @@ def get_config() -> ml_collections.ConfigDict:
     # Share of a grasp transfer's rotation fit that the correspondences between the fingers
     # carry (None: all correspondences weigh the same; dgcmjax.experience.transfer).
     c.transfer_roi_share = 0.5
+    c.transfer_object_icp = True  # refine a transfer's rotation by ICP of the whole object
     c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)

@@ -17,12 +17,20 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    restores the paper's.
 3. Translation: the difference of the mid-range centres ((max + min) / 2, as eq. 1) of the two
    corresponding ROI point sets, in metres, after the rotation.
-4. ICP (Open3D, point-to-point) of e's ROI points onto i's object points, from that start. On a
-   rim or a cylinder the ROI slides freely about the symmetry axis and ICP then turns the grasp,
-   so by default only the position ICP finds is kept (``icp_mode='translation'``; ``'full'`` is the paper's).
-5. Stand-off: the grasp moves along its approach so that the first input surface inside its
+4. Rotation refinement (not in the paper; ``object_icp``): ICP (Open3D, point-to-point) of e's
+   whole object points onto i's, from that start moved to the position step 5 finds; its
+   rotation is kept and step 3 redone with it. Correspondences fix a handle's side of a mug only loosely (median 25 degrees off on the
+   semantic queries), the shape fixes it well.
+5. ICP of e's ROI points onto i's object points, from that start. On a rim or a cylinder the
+   ROI slides freely about the symmetry axis and ICP then turns the grasp, so by default only
+   the position ICP finds is kept (``icp_mode='translation'``; ``'full'`` is the paper's).
+6. Stand-off: the grasp moves along its approach so that the first input surface inside its
    closing footprint lies as far from the origin as e's did (e's finger depth is kept).
-6. Score ``exp(-||f_i - f_e||)``; width: e's, widened until both fingers land in free space
+7. Score ``exp(-||f_i - f_e||)`` (the paper's) times the transfer's agreement (not in the
+   paper; ``agreement_distance``): the fraction of e's object points that the transform lays
+   within 5 mm of i's surface. A handle grasp carried to a mug's far side moves e's handle
+   where i has none (on the semantic queries a median 0.07 of the points agree for wrong
+   transfers, 0.41 for right ones); width: e's, widened until both fingers land in free space
    (:func:`opening_width`: a ring's wall pinch stays a pinch), rejected above the gripper's
    opening.
 
@@ -227,10 +235,12 @@ class GraspProposal:
 
     Attributes:
         T_cam_grasp: (4, 4) pose in the input's camera frame. width: opening in metres.
-        score: exp(-||f_i - f_e||) in (0, 1]. distance: ||f_i - f_e||.
+        score: exp(-||f_i - f_e||) times ``agreement``, in [0, 1]. distance: ||f_i - f_e||.
         experience_id: the database row it came from (None when unknown).
         roi_input: (S, S) bool input pixels matched to the experience's ROI.
         icp_fitness: fraction of the experience's ROI points ICP matched.
+        agreement: fraction of the experience's object points the transform lays on the
+            input's surface (1 when the settings leave it out).
     """
 
     T_cam_grasp: np.ndarray
@@ -240,11 +250,13 @@ class GraspProposal:
     experience_id: int | None = None
     roi_input: np.ndarray | None = field(default=None, repr=False)
     icp_fitness: float = 0.0
+    agreement: float = 1.0
 
 
 @dataclass(frozen=True)
 class TransferFailure:
-    """Why an experience gave no grasp (``reason``: 'no-roi', 'too-wide', 'no-surface')."""
+    """Why an experience gave no grasp (``reason``: 'no-roi', 'too-wide', 'no-surface', or
+    'disagrees': none of its object points lands on the input's surface)."""
 
     reason: str
     experience_id: int | None = None
@@ -264,10 +276,17 @@ class TransferSettings:
             body, a surface of revolution, leaves the turn about its axis to them.
         trim: fraction of worst correspondences dropped while fitting the rotation (refitted
             three times).
+        object_icp: refine the rotation by ICP of the experience's whole object onto the
+            input's, from the correspondences' fit, and keep ICP's rotation (the object's shape
+            fixes what loose correspondences leave free: a mug's turn about its axis).
         icp_mode: 'translation' keeps the correspondences' rotation and takes the position ICP
             finds for the experience's ROI; 'full' takes ICP's whole transform (the paper);
             'none' skips ICP.
         icp_distance: ICP's correspondence distance, metres.
+        agreement_distance: an experience point the transform lays within this distance of
+            the input's surface agrees (metres; about twice the sensor's axial noise at 1 m);
+            the score is ``exp(-||f_i - f_e||)`` times the agreeing fraction. None leaves the
+            paper's score.
         region: the gripper's closing region. max_width: the gripper's opening, metres.
     """
 
@@ -275,8 +294,10 @@ class TransferSettings:
     rotation_region: str = "object"
     roi_share: float | None = 0.5
     trim: float = 0.2
+    object_icp: bool = True
     icp_mode: str = "translation"
     icp_distance: float = 0.01
+    agreement_distance: float | None = 0.005
     region: ClosingRegion = REGION
     max_width: float = MAX_GRASP_WIDTH
 
@@ -287,6 +308,11 @@ class TransferSettings:
             )
         if self.roi_share is not None and not 0.0 <= self.roi_share <= 1.0:
             raise ValueError(f"roi_share must lie in [0, 1] or be None, got {self.roi_share}")
+        if self.agreement_distance is not None and not self.agreement_distance > 0:
+            raise ValueError(
+                f"agreement_distance must be positive (metres) or None, got "
+                f"{self.agreement_distance}"
+            )
         if self.icp_mode not in ("translation", "full", "none"):
             raise ValueError(
                 f"icp_mode must be 'translation', 'full' or 'none', got {self.icp_mode!r}"
@@ -294,6 +320,16 @@ class TransferSettings:
 
 
 DEFAULT_SETTINGS = TransferSettings()
+
+
+def surface_agreement(
+    source: np.ndarray, target: np.ndarray, T: np.ndarray, distance: float
+) -> float:
+    """Fraction of (N, 3) ``source`` points that the (4, 4) ``T`` puts within ``distance``
+    (metres) of the nearest of (M, 3) ``target`` points."""
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    nearest, _ = cKDTree(target).query(moved, distance_upper_bound=distance)
+    return float(np.mean(np.isfinite(nearest)))
 
 
 def fitted_width(
@@ -316,7 +352,8 @@ def align_experience(
     experience,
     settings: TransferSettings,
 ) -> tuple[np.ndarray, float]:
-    """(4, 4) ``T_input_experience`` and ICP fitness (steps 2-4 of the module docstring).
+    """(4, 4) ``T_input_experience`` and the ROI ICP's fitness (steps 2-5 of the module
+    docstring).
 
     Args:
         object_points: (N, 3) the input's object points (metres, camera frame).
@@ -329,17 +366,29 @@ def align_experience(
         R = trimmed_kabsch(corresponding, object_points, settings.trim, weights=weights)
     else:
         R = trimmed_kabsch(corresponding[matched], object_points[matched], settings.trim)
-    t = midrange(object_points[matched]) - midrange(corresponding[matched] @ R.T)
-    T, fitness = rigid(R, t), 0.0
+
+    roi = view_points(e.depth_crop, e.mask & e.roi, e.K_crop)
+    centre = np.append(roi.mean(axis=0), 1.0)
+
+    def placed(R: np.ndarray) -> np.ndarray:  # step 3: the ROIs' mid-range centres together
+        t = midrange(object_points[matched]) - midrange(corresponding[matched] @ R.T)
+        return rigid(R, t)
+
+    def roi_icp(T: np.ndarray) -> tuple[np.ndarray, float]:  # step 5, 'translation' mode
+        refined, fitness = icp(roi, object_points, T, settings.icp_distance)
+        moved = T.copy()
+        moved[:3, 3] += (refined @ centre - T @ centre)[:3]
+        return moved, fitness
+
+    T = placed(R)
+    if settings.object_icp:  # step 4, from the position the ROI's ICP finds
+        whole = view_points(e.depth_crop, e.mask, e.K_crop)
+        T = placed(icp(whole, object_points, roi_icp(T)[0], settings.icp_distance)[0][:3, :3])
     if settings.icp_mode == "none":
-        return T, fitness
-    experience_roi = view_points(e.depth_crop, e.mask & e.roi, e.K_crop)
-    refined, fitness = icp(experience_roi, object_points, T, settings.icp_distance)
+        return T, 0.0
     if settings.icp_mode == "full":
-        return refined, fitness
-    centre = np.append(experience_roi.mean(axis=0), 1.0)
-    T[:3, 3] += (refined @ centre - T @ centre)[:3]
-    return T, fitness
+        return icp(roi, object_points, T, settings.icp_distance)
+    return roi_icp(T)
 
 
 def transfer_grasp(
@@ -350,14 +399,14 @@ def transfer_grasp(
     distance: float,
     settings: TransferSettings = DEFAULT_SETTINGS,
 ) -> GraspProposal | TransferFailure:
-    """Carry ``experience``'s grasp onto the input view (module docstring, steps 1-6).
+    """Carry ``experience``'s grasp onto the input view (module docstring, steps 1-7).
 
     Args:
         input_points: (S, S, 3) camera-frame points of the input crop (metres), 0 off the mask.
         input_mask: (S, S) bool object pixels of the input crop.
         predicted_vdnoc: (S, S, 3) V_{i;e} from the decoder (or the true one, for an oracle).
         experience: a :class:`dgcmjax.experience.record.Experience`.
-        distance: ||f_i - f_e|| (the score is ``exp(-distance)``).
+        distance: ||f_i - f_e|| (the score is ``exp(-distance)`` times the agreement).
     """
     e, region = experience, settings.region
     targets = e.vdnoc[e.roi]
@@ -371,24 +420,33 @@ def transfer_grasp(
     object_points = input_points[input_mask]
     T, fitness = align_experience(object_points, values, matched, e, settings)
     grasp = T @ e.T_cam_grasp
-    offset_e = surface_offset(
-        view_points(e.depth_crop, e.mask, e.K_crop), e.T_cam_grasp, e.width, region
-    )
+    experience_points = view_points(e.depth_crop, e.mask, e.K_crop)
+    offset_e = surface_offset(experience_points, e.T_cam_grasp, e.width, region)
     offset_i = surface_offset(object_points, grasp, e.width, region)
     if offset_e is None or offset_i is None:
         return TransferFailure("no-surface", e.id)
-    grasp[:3, 3] += (offset_i - offset_e) * grasp[:3, 2]
+    stand_off = (offset_i - offset_e) * grasp[:3, 2]
+    grasp[:3, 3] += stand_off
     width = fitted_width(object_points, grasp, e.width, settings)
     if width > settings.max_width:
         return TransferFailure("too-wide", e.id)
     roi_input = np.zeros(input_mask.shape, dtype=bool)
     roi_input[input_mask] = matched
+    agreement = 1.0
+    if settings.agreement_distance is not None:
+        T[:3, 3] += stand_off  # the transform the grasp was given
+        agreement = surface_agreement(
+            experience_points, object_points, T, settings.agreement_distance
+        )
+        if agreement == 0.0:
+            return TransferFailure("disagrees", e.id)
     return GraspProposal(
         T_cam_grasp=grasp,
         width=float(width),
-        score=float(np.exp(-distance)),
+        score=float(np.exp(-distance) * agreement),
         distance=float(distance),
         experience_id=e.id,
         roi_input=roi_input,
         icp_fitness=fitness,
+        agreement=agreement,
     )

@@ -35,13 +35,17 @@ def protocol_objects(spec: str, instances: Sequence[int], seed: int) -> list[Obj
 
 
 def transfer_settings(config: ml_collections.ConfigDict) -> TransferSettings:
-    """The grasp-transfer settings of a trial config (its ``transfer_roi_share``).
+    """The grasp-transfer settings of a trial config (its ``transfer_*`` fields).
 
     Raises:
         ValueError: a share outside [0, 1] (the message names the field).
     """
     try:
-        return dataclasses.replace(DEFAULT_SETTINGS, roi_share=config.transfer_roi_share)
+        return dataclasses.replace(
+            DEFAULT_SETTINGS,
+            roi_share=config.transfer_roi_share,
+            object_icp=bool(config.transfer_object_icp),
+        )
     except ValueError as error:
         raise ValueError(f"--config.transfer_roi_share: {error}") from None
 
