@@ -56,6 +56,7 @@ def result_json(result) -> dict:
                 "experience_id": p.experience_id,
                 "roi_pixels": int(p.roi_input.sum()) if p.roi_input is not None else 0,
                 "icp_fitness": p.icp_fitness,
+                "agreement": p.agreement,
                 "roi_input_points": _roi_points(result.crop.points, p.roi_input),
             }
             for p in proposals

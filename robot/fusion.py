@@ -9,15 +9,16 @@ can be chosen over the baseline's, and a baseline grasp over DGCM-Net's:
     fused(c) = (q(c) + e(c)) / 2
 
 q(c) in [0, 1]: the baseline's geometric score of the candidate's pose
-(:func:`robot.baselines.pose_quality`; for an antipodal candidate the score the baseline gave
-its best member), e(c) in [0, 1]: the paper's experience term, the mean score exp(-||f_i - f_e||)
-of DGCM-Net's clusters within 5 cm and 15 degrees of c, each scoring its members' mean
-(:func:`dgcmjax.experience.clustering.experience_support`). A candidate whose hand fit fails the
-baseline's hand checks (too few points between the fingers, a finger inside the object, the hand
-through the table, too wide) scores 0, whatever experience says: it is not a grasp of what the
-camera sees. A DGCM-Net grasp that the geometry finds poor ranks below a good baseline grasp
-when experience is weak (a far nearest neighbour), above it when experience is strong; a
-baseline grasp that experience supports ranks above one that it does not.
+(:func:`robot.baselines.pose_quality`; for an antipodal candidate the score the baseline gave its
+best member), e(c) in [0, 1]: the paper's experience term, the mean score of DGCM-Net's clusters
+within 5 cm and 15 degrees of c, each scoring its members' mean
+(:func:`dgcmjax.experience.clustering.experience_support`; a member scores exp(-||f_i - f_e||)
+times its transfer's agreement, :mod:`dgcmjax.experience.transfer`). A candidate whose hand fit
+fails the baseline's hand checks (too few points between the fingers, a finger inside the object,
+the hand through the table, too wide) scores 0, whatever experience says: it is not a grasp of what
+the camera sees. A DGCM-Net grasp that the geometry finds poor ranks below a good baseline grasp
+when experience is weak (a far nearest neighbour), above it when experience is strong; a baseline
+grasp that experience supports ranks above one that it does not.
 """
 
 from __future__ import annotations
@@ -63,8 +64,8 @@ def rank_by(candidates: Sequence[Candidate], scores: np.ndarray, kind: str) -> l
 
 
 def experience_of(dgcm: Sequence[Candidate]) -> np.ndarray:
-    """(D,) the mean score exp(-||f_i - f_e||) of each DGCM-Net cluster's members (a cluster's
-    score is their sum, its support their number)."""
+    """(D,) the mean score of each DGCM-Net cluster's members (exp(-||f_i - f_e||) times the
+    transfer's agreement; a cluster's score is their sum, its support their number)."""
     return np.array([c.score / max(c.support, 1) for c in dgcm], dtype=np.float64)
 
 

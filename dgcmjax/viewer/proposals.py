@@ -63,8 +63,9 @@ class ViewGrasp:
 
 @dataclass(frozen=True)
 class ViewProposal:
-    """A transferred proposal: pose and width as ``ViewGrasp``, its score exp(-distance), the
-    experience it came from and the input ROI matched to it, (M, 3) query-camera points."""
+    """A transferred proposal: pose and width as ``ViewGrasp``, its score (exp(-distance) times
+    the transfer's agreement), the experience it came from and the input ROI matched to it,
+    (M, 3) query-camera points."""
 
     T_cam_grasp: np.ndarray
     width: float
