@@ -19,8 +19,8 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    corresponding ROI point sets, in metres, after the rotation.
 4. Rotation refinement (not in the paper; ``object_icp``): ICP (Open3D, point-to-point) of e's
    whole object points onto i's, from that start moved to the position step 5 finds; its
-   rotation is kept and step 3 redone with it. Correspondences fix a handle's side of a mug only loosely (median 25 degrees off on the
-   semantic queries), the shape fixes it well.
+   rotation is kept and step 3 redone with it. Correspondences fix the side of a mug's handle
+   only loosely (a median 25 degrees off on the semantic queries), the shape well (6).
 5. ICP of e's ROI points onto i's object points, from that start. On a rim or a cylinder the
    ROI slides freely about the symmetry axis and ICP then turns the grasp, so by default only
    the position ICP finds is kept (``icp_mode='translation'``; ``'full'`` is the paper's).
@@ -264,7 +264,8 @@ class TransferFailure:
 
 @dataclass(frozen=True)
 class TransferSettings:
-    """How grasps are carried over (defaults chosen with ``python -m dgcmjax.offline``; docs/results.md).
+    """How grasps are carried over (defaults measured with ``python -m dgcmjax.offline`` and
+    ``evaluate.py semantic``; docs/results.md).
 
     Attributes:
         theta_c: ROI correspondence threshold, VD-NOC units (paper: 0.3).
@@ -277,8 +278,9 @@ class TransferSettings:
         trim: fraction of worst correspondences dropped while fitting the rotation (refitted
             three times).
         object_icp: refine the rotation by ICP of the experience's whole object onto the
-            input's, from the correspondences' fit, and keep ICP's rotation (the object's shape
-            fixes what loose correspondences leave free: a mug's turn about its axis).
+            input's, from the correspondences' fit at the position the ROI's ICP finds, and
+            keep ICP's rotation (the object's shape fixes what loose correspondences leave
+            free: a mug's turn about its axis).
         icp_mode: 'translation' keeps the correspondences' rotation and takes the position ICP
             finds for the experience's ROI; 'full' takes ICP's whole transform (the paper);
             'none' skips ICP.

@@ -1,6 +1,6 @@
-"""The record log and success tables of the trial experiments: the protocol's objects and
-transfer settings, the append-only JSON-lines record log (a rerun resumes), the success table in the shape of the paper's
-Table 2 and the median seconds per trial stage."""
+"""The record log and success tables of the trial experiments: the protocol's objects and transfer
+settings, the append-only JSON-lines record log (a rerun resumes), the success table in the shape
+of the paper's Table 2 and the median seconds per trial stage."""
 
 from __future__ import annotations
 
