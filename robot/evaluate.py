@@ -24,6 +24,8 @@ import json
 import sys
 from pathlib import Path
 
+import ml_collections
+
 import configs
 from configs.loader import ConfigError, load_config, split_overrides
 from dgcmjax.network.loading import BUNDLED_MODEL
@@ -83,12 +85,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from robot.experiments.incremental import run_incremental
-    from robot.experiments.offline import run_offline
-    from robot.experiments.records import format_table
-    from robot.experiments.semantic import run_semantic
-    from robot.experiments.trials import run_trials
-
     out = Path(args.out)
     if args.command == "trials" and args.view:
         from dgcmjax.viewer.server import ViewerError, require_viewer
@@ -98,6 +94,26 @@ def main(argv: list[str] | None = None) -> int:
         except ViewerError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
+    try:
+        summary = run_command(args, config, out)
+    except ValueError as error:  # bad input found in the run (objects, views, model files)
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    if args.command == "trials" and args.view:
+        return view_trials(Path(summary["records"]), args.host, args.port)
+    return 0
+
+
+def run_command(args: argparse.Namespace, config: ml_collections.ConfigDict, out: Path) -> dict:
+    """Run ``args.command`` and print its table; returns its JSON summary."""
+    from robot.experiments.incremental import run_incremental
+    from robot.experiments.offline import run_offline
+    from robot.experiments.records import format_table
+    from robot.experiments.semantic import run_semantic
+    from robot.experiments.trials import run_trials
+
     if args.command == "trials":
         summary = run_trials(
             config,
@@ -119,11 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         summary = run_semantic(config, args.model)
         print(json.dumps(summary, indent=1))
-    if args.json:
-        Path(args.json).write_text(json.dumps(summary, indent=1))
-    if args.command == "trials" and args.view:
-        return view_trials(Path(summary["records"]), args.host, args.port)
-    return 0
+    return summary
 
 
 def view_trials(log_path: Path, host: str, port: int) -> int:

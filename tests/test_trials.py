@@ -35,6 +35,14 @@ def test_the_transfer_share_comes_from_the_config_and_a_bad_one_stops_the_comman
     assert "transfer_roi_share" in capsys.readouterr().err and not out.exists()
 
 
+def test_bad_objects_stop_the_command_with_one_message(tmp_path, capsys):
+    args = ["trials", "--config", str(SMOKE), "--method", "heightmap", "--objects", "cna"]
+    assert evaluate.main([*args, "--out", str(tmp_path / "trials")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "'cna' is not a procedural class" in err
+    assert "Traceback" not in err
+
+
 def test_trials_write_a_table_and_resume_without_redoing(tmp_path):
     out, summary = tmp_path / "trials", tmp_path / "heightmap.json"
     args = [
