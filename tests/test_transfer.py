@@ -106,8 +106,9 @@ def test_oracle_transfer_recovers_the_grasp_under_new_pose_and_scale(mug_views):
         assert proposal.score == pytest.approx(np.exp(-0.5) * proposal.agreement)
         assert 0.3 < proposal.agreement <= 1.0
         # ICP of the whole object trusts the shape over the correspondences: across a 10 %
-        # scale change and views 46 degrees apart it turns exact ones by about 12 degrees,
-        # still within the offline metric (correspondences from the network are far looser).
+        # scale change and views 46 degrees apart it turns exact ones by about 12 degrees in
+        # all, 2-2.5 of them off the approach, within the offline metric (correspondences from
+        # the network are far looser).
         refined = transfer_grasp(crop_i.points, crop_i.mask, v, e, 0.5)
         assert grasp_is_correct(refined.T_cam_grasp, grasp_i), e.rotation_deg
         assert proposal.roi_input.sum() >= e.roi.sum() // 2

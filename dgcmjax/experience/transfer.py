@@ -352,6 +352,7 @@ def align_experience(
     values: np.ndarray,
     matched: np.ndarray,
     experience,
+    experience_points: np.ndarray,
     settings: TransferSettings,
 ) -> tuple[np.ndarray, float]:
     """(4, 4) ``T_input_experience`` and the ROI ICP's fitness (steps 2-5 of the module
@@ -360,6 +361,7 @@ def align_experience(
     Args:
         object_points: (N, 3) the input's object points (metres, camera frame).
         values: (N, 3) V_{i;e} of those points. matched: (N,) bool the input's ROI.
+        experience_points: (M, 3) the experience's object points (metres, its camera frame).
     """
     e = experience
     corresponding = from_vdnoc(values, e.vdnoc_center, e.vdnoc_extent)  # (N, 3) in e, metres
@@ -384,8 +386,8 @@ def align_experience(
 
     T = placed(R)
     if settings.object_icp:  # step 4, from the position the ROI's ICP finds
-        whole = view_points(e.depth_crop, e.mask, e.K_crop)
-        T = placed(icp(whole, object_points, roi_icp(T)[0], settings.icp_distance)[0][:3, :3])
+        start = roi_icp(T)[0]
+        T = placed(icp(experience_points, object_points, start, settings.icp_distance)[0][:3, :3])
     if settings.icp_mode == "none":
         return T, 0.0
     if settings.icp_mode == "full":
@@ -420,9 +422,9 @@ def transfer_grasp(
     if matched.sum() < MIN_ROI_POINTS:
         return TransferFailure("no-roi", e.id)
     object_points = input_points[input_mask]
-    T, fitness = align_experience(object_points, values, matched, e, settings)
-    grasp = T @ e.T_cam_grasp
     experience_points = view_points(e.depth_crop, e.mask, e.K_crop)
+    T, fitness = align_experience(object_points, values, matched, e, experience_points, settings)
+    grasp = T @ e.T_cam_grasp
     offset_e = surface_offset(experience_points, e.T_cam_grasp, e.width, region)
     offset_i = surface_offset(object_points, grasp, e.width, region)
     if offset_e is None or offset_i is None:
