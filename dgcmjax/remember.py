@@ -1,12 +1,14 @@
 """Store a grasp on your own depth image as an experience (creates the database if absent).
 
     python -m dgcmjax.remember [--model M] --db DIR --depth depth.png \\
-        --mask mask.png --intrinsics fx,fy,cx,cy --grasp grasp.json [--class-name mug]
+        --mask mask.png --intrinsics fx,fy,cx,cy --grasp grasp.json [--class-name mug] [--mirror]
 
 ``grasp.json``: ``{"T_cam_grasp": 4x4 (camera frame, OpenCV axes, metres; gripper z = approach,
 x = closing), "width": metres}``. The view is preprocessed as every input is, encoded, and stored
 with its four in-plane-rotated duplicates in one transaction (``python -m dgcmjax.experience_db
-list DIR`` shows it).
+list DIR`` shows it). ``--mirror`` stores the view mirrored left to right as a second group (source
+``<source>:mirrored``): for an object with a plane of mirror symmetry, such as a mug through its
+handle, it is the same grasp seen at another pose.
 """
 
 from __future__ import annotations
@@ -74,6 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--class-name", default=None)
     parser.add_argument("--object-id", default=None)
     parser.add_argument("--source", default="annotation")
+    parser.add_argument(
+        "--mirror",
+        action="store_true",
+        help="also store the view mirrored (objects with a plane of mirror symmetry)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
     from dgcmjax.experience.database import ExperienceDB, ExperienceDBError, validate_group
@@ -88,32 +95,31 @@ def main(argv: list[str] | None = None) -> int:
         K = parse_intrinsics(args.intrinsics)
         T, width = read_grasp(args.grasp)
         model = load_model(args.model)
-        rows = group_from_image(
-            model,
-            depth,
-            mask,
-            K,
-            T,
-            width,
-            object_id=args.object_id,
-            class_name=args.class_name,
-            source=args.source,
-        )
-        check_transferable(rows, args.grasp)
+        labels = {"object_id": args.object_id, "class_name": args.class_name}
+        groups = [group_from_image(model, depth, mask, K, T, width, source=args.source, **labels)]
+        if args.mirror:
+            source = f"{args.source}:mirrored"
+            groups.append(
+                group_from_image(
+                    model, depth, mask, K, T, width, source=source, mirror=True, **labels
+                )
+            )
         cfg = model.config
-        validate_group(rows, cfg.crop_size, cfg.descriptor_dim)  # before a database is made
+        for rows in groups:
+            check_transferable(rows, args.grasp)
+            validate_group(rows, cfg.crop_size, cfg.descriptor_dim)  # before a database is made
         fingerprint = model_fingerprint(args.model)
         with ExperienceDB.open_or_create(
             args.db, fingerprint, cfg.descriptor_dim, cfg.crop_size
         ) as db:
-            ids = db.add_group(rows)
+            ids = [db.add_group(rows) for rows in groups]
             total = len(db)
     except (InputFileError, PreprocessError, ModelFileError, ExperienceDBError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(
-        f"stored group {ids[0]} ({len(ids)} rows with the rotated duplicates); {total} rows in {args.db}"
-    )
+    for name, group in zip(("group", "its mirrored group"), ids, strict=False):
+        print(f"stored {name} {group[0]} ({len(group)} rows with the rotated duplicates)")
+    print(f"{total} rows in {args.db}")
     return 0
 
 

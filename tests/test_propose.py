@@ -325,3 +325,37 @@ def test_a_clusters_opening_is_its_narrowest_member_fitted_at_its_pose():
     # plus the margin, and no further (the 6 cm gap leaves the fingers room).
     (grown,) = refit_widths(cluster_grasps([T], [0.004], [0.5]), [member(0.004)], points)
     assert 0.01 + GRASP_MARGIN - 0.002 <= grown.width <= 0.01 + GRASP_MARGIN + 0.002
+
+
+def test_remember_mirror_stores_the_view_and_its_mirror_as_two_groups(tmp_path, views, capsys):
+    """``--mirror`` writes a second group, labelled, whose rows are the mirrored view's
+    (build_group(..., mirror=True)) read back from disk, rolls and all."""
+    from dgcmjax import remember
+    from dgcmjax.experience.record import group_from_image
+
+    v = views[1][0]  # the mug
+    np.save(tmp_path / "depth.npy", v.depth)
+    np.save(tmp_path / "mask.npy", v.mask)
+    (tmp_path / "grasp.json").write_text(
+        json.dumps({"T_cam_grasp": v.T_cam_grasp.tolist(), "width": v.width})
+    )
+    K = HSR_HEAD
+    db_dir = tmp_path / "db"
+    args = ["--db", str(db_dir), "--depth", str(tmp_path / "depth.npy")]
+    args += ["--mask", str(tmp_path / "mask.npy"), "--grasp", str(tmp_path / "grasp.json")]
+    args += ["--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}", "--mirror"]
+    assert remember.main(args) == 0
+    assert "its mirrored group 6 (5 rows" in capsys.readouterr().out
+    model = load_model(BUNDLED_MODEL)
+    expected = group_from_image(
+        model, v.depth, v.mask, HSR_HEAD.K, v.T_cam_grasp, v.width, mirror=True
+    )
+    with ExperienceDB.open(db_dir, model_fingerprint(BUNDLED_MODEL)) as db:
+        plain, mirrored = db.groups()
+        assert (plain.source, mirrored.source) == ("annotation", "annotation:mirrored")
+        rows = db.get_many(list(mirrored.ids))
+    for row, want in zip(rows, expected, strict=True):
+        np.testing.assert_allclose(row.T_cam_grasp, want.T_cam_grasp, atol=1e-12)
+        assert (row.mask == want.mask).all() and (row.roi == want.roi).all()
+    assert rows[0].depth is None
+    assert grasp_error(rows[0].T_cam_grasp, v.T_cam_grasp)[1] > 1.0  # not the view as seen

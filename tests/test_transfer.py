@@ -16,7 +16,13 @@ from dgcmjax.experience.clustering import (
     grasp_is_correct,
     mean_pose,
 )
-from dgcmjax.experience.record import ROTATIONS_DEG, build_group, roll_about, rolled_depth
+from dgcmjax.experience.record import (
+    ROTATIONS_DEG,
+    build_group,
+    mirror_across,
+    reimaged_depth,
+    roll_about,
+)
 from dgcmjax.experience.transfer import (
     DEFAULT_SETTINGS,
     GraspProposal,
@@ -151,7 +157,7 @@ def test_rotated_duplicates_show_the_same_surface_rolled(mug_views):
     tree = cKDTree(points)
     for angle in (-90.0, 45.0):
         R = roll_about(axis, np.deg2rad(angle))
-        depth, mask = rolled_depth(crop.depth, crop.mask, crop.K_crop, R)
+        depth, mask = reimaged_depth(crop.depth, crop.mask, crop.K_crop, R)
         assert abs(mask.sum() - crop.mask.sum()) < 0.1 * crop.mask.sum()
         rolled = view_points(depth, mask, crop.K_crop)
         # Rolled back, every point lies on the original view's surface (within a pixel's size).
@@ -166,6 +172,42 @@ def test_rotated_duplicates_show_the_same_surface_rolled(mug_views):
         assert (
             abs(roi.sum() - roi_mask(crop.points, crop.mask, grasp, width).sum()) <= 0.2 * roi.sum()
         )
+
+
+def test_a_mirrored_group_is_the_mug_seen_at_its_mirrored_pose():
+    """A mug is symmetric in its handle's plane (object y -> -y), so its view reflected in a plane
+    through the camera centre is a render of the mug at pose M T S: the mirrored row's points lie
+    on that render's surface and its grasp is that render's handle grasp."""
+    mug = make_procedural("mug", 0, seed=3)
+    handle = next(g for g in mug.grasps if g.kind == "handle")
+    T = pose_from_view(ViewParams(0.9, 0.5, 0.1, 1.0, (330, 230)), K)
+    renderer = ObjectViewRenderer([mug], HSR_HEAD.width, HSR_HEAD.height)
+    depth = renderer.depth(0, T, np.ones(3), K)
+    crop = preprocess(depth, depth > 0, K, size=64)
+    axis = np.linalg.solve(crop.K_crop, [32.0, 32.0, 1.0])
+    M = np.eye(4)
+    M[:3, :3] = mirror_across(axis)
+    T_mirrored = M @ T @ np.diag([1.0, -1.0, 1.0, 1.0])  # a proper rigid motion: det +1
+    depth_m = renderer.depth(0, T_mirrored, np.ones(3), K)
+    renderer.close()
+    rendered = preprocess(depth_m, depth_m > 0, K, size=64)
+    grasp = T @ handle.T_obj_grasp
+    row = build_group(
+        load_model(BUNDLED), crop, grasp, handle.width, rotations_deg=(0.0,), mirror=True
+    )[0]
+    assert row.depth is None  # the full image shows the view unmirrored
+    points = view_points(row.depth_crop, row.mask, row.K_crop)
+    truth = view_points(rendered.depth, rendered.mask, rendered.K_crop)
+    for a, b in ((points, truth), (truth, points)):
+        gap, _ = cKDTree(b).query(a)
+        assert np.median(gap) < 0.002 and np.percentile(gap, 95) < 0.006
+    assert abs(row.mask.sum() - crop.mask.sum()) < 0.1 * crop.mask.sum()
+    R = row.T_cam_grasp[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    dt, dr = grasp_distance(row.T_cam_grasp, T_mirrored @ handle.T_obj_grasp)
+    assert dt < 1e-9 and dr < 1e-6, (dt, dr)
+    assert row.roi.sum() >= 0.8 * roi_mask(crop.points, crop.mask, grasp, handle.width).sum()
 
 
 def test_kabsch_and_its_trimmed_form_recover_a_rotation():

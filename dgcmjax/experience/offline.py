@@ -17,7 +17,7 @@ from another instance of the class or from another class).
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,15 +114,22 @@ def render_views(objects: Sequence[ObjectModel], views: int, seed: int) -> list[
     return out
 
 
-def build_store(model, per_object: list[list[View]], n: int, keep=None):
+def build_store(model, per_object: list[list[View]], n: int, keep=None, mirror: bool = False):
     """An in-memory database of the first ``n`` views of every object for which ``keep(view)``
-    holds (all when None)."""
+    holds (all when None); with ``mirror``, each view's mirrored group as well
+    (``build_group(..., mirror=True)``, source 'annotation:mirrored')."""
     store = MemoryExperiences()
     for views in per_object:
         for v in views[:n]:
             if keep is not None and not keep(v):
                 continue
             store.add_group(v.experience_group(model, keep_image=False))
+            if mirror:
+                store.add_group(
+                    v.experience_group(
+                        model, keep_image=False, mirror=True, source="annotation:mirrored"
+                    )
+                )
     return store
 
 
@@ -154,32 +161,38 @@ def score_queries(proposer: GraspProposer, views: Sequence[View]) -> list[dict]:
 DATABASES = ("all", "other-instances", "same-class")
 
 
+def _usable_by(database: str, query: View) -> Callable[[View], bool]:
+    """Whether an experience view may serve ``query``'s object in ``database`` (not 'all')."""
+    if database == "other-instances":
+        return lambda v: v.object_id != query.object_id
+    return lambda v: v.class_name == query.class_name
+
+
 def evaluate(
     model,
     per_object: list[list[View]],
     experiences_per_instance: int,
     database: str = "all",
     settings: TransferSettings = DEFAULT_SETTINGS,
+    mirror: bool = False,
 ) -> tuple[dict[str, float], list[dict]]:
     """Accuracy per class (and 'overall') with the first n views of each object as experience.
 
     ``database``: 'all' (one all-class database), 'other-instances' (a query's own object left
     out, so every grasp comes from another instance: the paper's instance-to-instance transfer),
-    'same-class' (only the query's class: the paper's class-specific database).
+    'same-class' (only the query's class: the paper's class-specific database). ``mirror``: each
+    experience view is stored mirrored as well (:func:`build_store`).
     """
     if database not in DATABASES:
         raise ValueError(f"database must be one of {DATABASES}, got {database!r}")
     n = experiences_per_instance
-    shared = build_store(model, per_object, n) if database == "all" else None
+    shared = build_store(model, per_object, n, mirror=mirror) if database == "all" else None
     records = []
     for views in per_object:
-        own = views[0]
-        if database == "other-instances":
-            store = build_store(model, per_object, n, lambda v, o=own: v.object_id != o.object_id)
-        elif database == "same-class":
-            store = build_store(model, per_object, n, lambda v, o=own: v.class_name == o.class_name)
-        else:
+        if database == "all":
             store = shared
+        else:
+            store = build_store(model, per_object, n, _usable_by(database, views[0]), mirror)
         records += score_queries(GraspProposer(model, store, settings=settings), views[n:])
     by_class: dict[str, list[bool]] = defaultdict(list)
     for r in records:

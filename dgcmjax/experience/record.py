@@ -9,6 +9,12 @@ Frames: a row's camera frame is the crop's camera (OpenCV, metres). A duplicate 
 (which passes through the object's 3D mask centroid); its ``T_cam_grasp`` is the grasp in that
 virtual frame. Rolling a camera about its centre keeps every ray, so a duplicate shows exactly
 the surface the real view saw, only re-imaged.
+
+A *mirrored* group (``build_group(..., mirror=True)``) is the view reflected in the plane through
+the camera centre that holds the crop's centre ray and the camera's y axis (the image flipped
+left to right about the crop's centre), with its rolls: for an object with a plane of mirror
+symmetry (a mug through its handle, a box, a bottle) it is a view of the same object at another
+pose, a mug's handle on the other side.
 """
 
 from __future__ import annotations
@@ -82,20 +88,29 @@ def roll_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle_rad) * cross + (1 - np.cos(angle_rad)) * cross @ cross
 
 
-def rolled_depth(
+def mirror_across(axis: np.ndarray) -> np.ndarray:
+    """(3, 3) reflection in the plane through the camera centre holding ``axis`` (a ray, camera
+    frame) and the camera's y axis: for a ray near the optical axis, x -> -x."""
+    normal = np.cross(np.asarray(axis, dtype=np.float64), [0.0, 1.0, 0.0])
+    normal /= np.linalg.norm(normal)
+    return np.eye(3) - 2.0 * np.outer(normal, normal)
+
+
+def reimaged_depth(
     depth: np.ndarray, mask: np.ndarray, K_crop: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The crop a camera sees after its scene is rotated by ``R`` about the camera centre.
+    """The crop a camera sees after its scene is rotated (or reflected) by ``R`` about the camera
+    centre.
 
     Each new pixel looks up (nearest) the old pixel whose ray ``R^T`` maps its own ray onto,
-    and takes that point rotated by ``R``; its depth is the rotated point's z.
+    and takes that point moved by ``R``; its depth is the moved point's z.
 
     Args:
         depth: (S, S) float32 metres, 0 off the object. mask: (S, S) bool.
-        K_crop: (3, 3) intrinsics of the crop. R: (3, 3) rotation in the camera frame.
+        K_crop: (3, 3) intrinsics of the crop. R: (3, 3) orthogonal, in the camera frame.
 
     Returns:
-        (S, S) float32 depth and (S, S) bool mask of the rolled view.
+        (S, S) float32 depth and (S, S) bool mask of the re-imaged view.
     """
     from render.camera import pixel_rays
 
@@ -127,7 +142,7 @@ def group_from_image(
     """:func:`build_group` of a full depth image (H, W) and object mask: the view is
     preprocessed (``render.preprocess.preprocess`` at the model's crop size) as every input is.
     ``keep_image`` stores the full depth and mask on the first row; ``labels`` are
-    ``object_id``, ``class_name``, ``source``, ``rotations_deg``, ``cache_decoder``."""
+    ``object_id``, ``class_name``, ``source``, ``rotations_deg``, ``cache_decoder``, ``mirror``."""
     from render.preprocess import preprocess
 
     crop = preprocess(depth, mask, K, size=model.config.crop_size)
@@ -148,6 +163,7 @@ def build_group(
     source: str = "annotation",
     rotations_deg: tuple[float, ...] = ROTATIONS_DEG,
     cache_decoder: bool = True,
+    mirror: bool = False,
 ) -> list[Experience]:
     """One stored grasp as database rows: the view and its in-plane-rotated duplicates.
 
@@ -158,9 +174,12 @@ def build_group(
         depth, image_mask: the full image, kept on the first row.
         rotations_deg: the rolls; the first must be 0 (the view as seen).
         cache_decoder: store the VD-NOC encoder's code and skips (faster retrieval, more disk).
+        mirror: the rows of the view mirrored (:func:`mirror_across` its centre ray) instead, the
+            grasp reflected with it and its closing axis turned (a reflection of a parallel-jaw
+            gripper is the gripper again); the full image is not kept (it shows the unmirrored view).
 
     Each duplicate is the view rolled about the ray through the crop centre (the mask's 3D
-    centroid, so the crop stays centred): its crop re-imaged by :func:`rolled_depth`, normals and
+    centroid, so the crop stays centred): its crop re-imaged by :func:`reimaged_depth`, normals and
     VD-NOC recomputed from that depth by the preprocessing everything else uses, the grasp rolled
     with it, the ROI measured again.
     """
@@ -171,16 +190,21 @@ def build_group(
         raise ValueError("the first rotation must be 0 (the view as seen)")
     S = crop.mask.shape[0]
     axis = np.linalg.solve(crop.K_crop, np.array([S / 2, S / 2, 1.0]))
+    reflection = mirror_across(axis) if mirror else np.eye(3)
+    if mirror:
+        depth = image_mask = None
     crops, grasps = [], []
     for angle in rotations_deg:
-        R = roll_about(axis, np.deg2rad(angle))
-        if angle == 0:
+        R = roll_about(axis, np.deg2rad(angle)) @ reflection
+        if angle == 0 and not mirror:
             view = crop
         else:
-            rolled, rolled_mask = rolled_depth(crop.depth, crop.mask, crop.K_crop, R)
-            view = finish_crop(crop.window, crop.K, rolled, rolled_mask)
+            moved, moved_mask = reimaged_depth(crop.depth, crop.mask, crop.K_crop, R)
+            view = finish_crop(crop.window, crop.K, moved, moved_mask)
         T = T_cam_grasp.copy()
         T[:3, :] = R @ T_cam_grasp[:3, :]
+        if mirror:
+            T[:3, 0] *= -1.0  # det(R) = -1: turning the closing axis makes the frame right-handed
         crops.append(view)
         grasps.append(T)
     normals = np.stack([c.normals for c in crops]).astype(np.float32)
