@@ -28,7 +28,7 @@ import ml_collections
 
 import configs
 from configs.loader import ConfigError, load_config, split_overrides
-from dgcmjax.network.loading import BUNDLED_MODEL
+from dgcmjax.network.loading import BUNDLED_MODEL, HANDLES_MODEL
 from dgcmjax.viewer.server import DEFAULT_HOST, DEFAULT_PORT
 from robot.methods import METHODS
 
@@ -45,9 +45,16 @@ def parser() -> argparse.ArgumentParser:
     for name in ("trials", "incremental", "offline", "semantic"):
         s = sub.add_parser(name)
         s.add_argument("--config", default=str(PAPER_TRIALS))
-        s.add_argument(
-            "--model", default=str(BUNDLED_MODEL), help="model file (default: the bundled one)"
-        )
+        if name == "semantic":
+            s.add_argument(
+                "--model",
+                default=str(HANDLES_MODEL),
+                help="model file (default: the 128 px model that resolves handles, handles128.npz)",
+            )
+        else:
+            s.add_argument(
+                "--model", default=str(BUNDLED_MODEL), help="model file (default: the bundled one)"
+            )
         s.add_argument("--out", default="runs/trials")
         s.add_argument("--json", default=None, help="where to write the summary")
         if name == "trials":

@@ -46,4 +46,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.semantic_max_views_per_mug = 320
     c.semantic_experiences_per_mug = 2
     c.semantic_queries_per_mug = 16
+    # Store each handle experience mirrored as well (a mug is symmetric in its handle's plane:
+    # the mirrored view shows the handle on the other side, as a second annotation would).
+    c.semantic_mirror_experiences = True
     return c

@@ -19,6 +19,9 @@ from dgcmjax.network.config import ModelConfig
 BACKENDS = ("numpy", "jax")
 #: The bundled small model (64 px, half width), shipped inside the package: every ``--model``'s default.
 BUNDLED_MODEL = Path(__file__).resolve().parents[1] / "models" / "small.npz"
+#: The 128 px quarter-width model of ``configs/train/handles.py``, shipped too: it resolves a
+#: mug's handle (``evaluate.py semantic``'s default), the small model does not.
+HANDLES_MODEL = BUNDLED_MODEL.with_name("handles128.npz")
 NUMPY_MODULE = "dgcmjax.network.numpy_model"  # the module that runs the network with no JAX
 
 

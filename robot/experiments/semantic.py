@@ -3,6 +3,8 @@ best grasp on an unseen mug lands on its handle."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import ml_collections
 import numpy as np
 
@@ -56,7 +58,8 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     Each mug of ``config.target_instances`` is viewed until it has shown its handle
     (:func:`handle_views`; views whose handle is turned away are left out, counted) in
     ``config.semantic_experiences_per_mug`` views, its experiences, plus
-    ``config.semantic_queries_per_mug``, its queries, matched against the other mugs' experiences.
+    ``config.semantic_queries_per_mug``, its queries, matched against the other mugs' experiences
+    (each stored mirrored as well with ``config.semantic_mirror_experiences``).
 
     Raises:
         ValueError: a mug shows its handle in too few views (the message says what to change).
@@ -75,7 +78,9 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
     hidden = sum(taken - len(rows) for rows, taken in found)
     unused = sum(len(rows) - n - queries for rows in visible)
     used = [rows[: n + queries] for rows in visible]
-    accuracy, records = evaluate(model, used, n, "other-instances", transfer_settings(config))
+    settings = transfer_settings(config)
+    mirror = bool(config.semantic_mirror_experiences)
+    accuracy, records = evaluate(model, used, n, "other-instances", settings, mirror)
     near = [r["translation_error_m"] < 0.03 for r in records]
     on_handle = [a and r["rotation_error_deg"] < 15 for a, r in zip(near, records, strict=True)]
     return {
@@ -88,6 +93,8 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
         "views_with_handle_hidden": hidden,
         "views_with_handle_visible_unused": unused,
         "experiences_per_mug": n,
+        "mirrored_experiences": mirror,
+        "transfer": dataclasses.asdict(settings),
         "views_per_mug": [taken for _, taken in found],
         "depth_noise": bool(config.depth_noise),
     }
