@@ -5,7 +5,7 @@ import json
 import pytest
 
 from robot.experiments.incremental import attempts_needed, second_success_rate
-from robot.experiments.records import RecordLog, format_table, success_table
+from robot.experiments.records import RecordLog, format_table, settings_path, success_table
 from robot.trial import TrialRecord
 
 
@@ -25,6 +25,27 @@ def test_record_log_resumes_and_ignores_a_torn_last_line(tmp_path):
     again.append(record("can-005/2", "can", True))
     assert json.loads(path.read_text().splitlines()[-1])["trial_id"] == "can-005/2"
     assert len(RecordLog(path).records) == 3
+
+
+def test_a_record_log_resumes_only_under_the_settings_it_was_started_with(tmp_path):
+    path = tmp_path / "trials-dgcm.jsonl"
+    noisy = {"depth_noise": True, "seed": 0, "objects": "can"}
+    log = RecordLog(path, noisy)
+    assert json.loads(settings_path(path).read_text()) == noisy
+    log.append(record("can-005/0", "can", True))
+    assert len(RecordLog(path, dict(noisy)).records) == 1  # the same settings resume
+    with pytest.raises(ValueError, match="depth_noise True then, False now") as error:
+        RecordLog(path, {**noisy, "depth_noise": False})
+    assert "pass a fresh --out" in str(error.value) and str(path) in str(error.value)
+    with pytest.raises(ValueError, match="max_candidates None then, 5 now"):
+        RecordLog(path, {**noisy, "max_candidates": 5})  # a field it did not have
+    assert json.loads(settings_path(path).read_text()) == noisy  # a refusal changes nothing
+    settings_path(path).unlink()  # a log from before settings were kept resumes unchecked
+    assert len(RecordLog(path, {"depth_noise": False}).records) == 1
+    assert not settings_path(path).exists()
+    fresh = tmp_path / "other" / "trials-fused.jsonl"  # a new log keeps whatever it is given
+    RecordLog(fresh, {"depth_noise": False})
+    assert settings_path(fresh).name == "trials-fused.settings.json"
 
 
 def test_success_table_counts_per_class_and_reasons():

@@ -43,7 +43,7 @@ def test_bad_objects_stop_the_command_with_one_message(tmp_path, capsys):
     assert "Traceback" not in err
 
 
-def test_trials_write_a_table_and_resume_without_redoing(tmp_path):
+def test_trials_write_a_table_and_resume_without_redoing(tmp_path, capsys):
     out, summary = tmp_path / "trials", tmp_path / "heightmap.json"
     args = [
         "trials",
@@ -73,6 +73,12 @@ def test_trials_write_a_table_and_resume_without_redoing(tmp_path):
     assert evaluate.main(args) == 0  # nothing left to do: the records are reused
     assert (out / "trials-heightmap.jsonl").read_text().splitlines() == lines
     assert json.loads(summary.read_text())["success"] == first["success"]
+    # Ideal depth into the same --out would report the noisy records as ideal: refused.
+    capsys.readouterr()
+    assert evaluate.main([*args, "--config.depth_noise=False"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "depth_noise True then, False now" in err
+    assert (out / "trials-heightmap.jsonl").read_text().splitlines() == lines
 
 
 def test_a_typo_in_a_trial_config_key_is_an_error(capsys):
@@ -139,3 +145,18 @@ def test_a_baseline_chain_falls_back_on_a_tape_roll():
     record = run_trial(scene, chain, "tape-005/0", 0, 11)
     assert record.success, record.reason
     scene.close()
+
+
+def test_the_prior_experience_is_reused_only_under_the_settings_it_was_built_with(tmp_path):
+    from configs.loader import load_config
+    from robot.experiments.prior_experience import prior_experience
+    from robot.experiments.records import PRIOR_FIELDS, keep_settings, run_settings, settings_path
+
+    built = load_config(SMOKE, [])
+    directory = tmp_path / "experiences"
+    directory.mkdir()  # as a first run leaves it, its settings beside it
+    keep_settings(settings_path(directory), run_settings(built, PRIOR_FIELDS), directory, 0)
+    changed = load_config(SMOKE, ["--config.experience_views=3"])
+    with pytest.raises(ValueError, match="experience_views 1 then, 3 now"):
+        prior_experience(changed, None, str(BUNDLED_MODEL), tmp_path)
+    assert list(directory.iterdir()) == []  # refused before anything was built

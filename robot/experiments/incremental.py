@@ -19,7 +19,13 @@ from robot.experiments.prior_experience import (
     prior_experience,
     success_recorder,
 )
-from robot.experiments.records import RecordLog, protocol_objects, transfer_settings
+from robot.experiments.records import (
+    INCREMENTAL_FIELDS,
+    RecordLog,
+    protocol_objects,
+    run_settings,
+    transfer_settings,
+)
 from robot.experiments.trials import trial_seed
 from robot.methods import make_method
 from robot.scene import Scene
@@ -50,11 +56,12 @@ def attempts_needed(successes: Sequence[bool], minimum: int, window: int = RATE_
 
 def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Path) -> dict:
     """The incremental experiment (see the module docstring); returns the JSON summary."""
-    from dgcmjax.network.loading import load_model
+    from dgcmjax.network.loading import load_model, model_fingerprint
     from robot.methods import DgcmMethod, IncrementalMethod
 
     out = Path(out)
     model = load_model(model_path)
+    settings = run_settings(config, INCREMENTAL_FIELDS, model=model_fingerprint(model_path))
     base = prior_experience(config, model, model_path, out)
     snapshot = base.export(out / "incremental" / "prior.sqlite")
     base.close()
@@ -64,7 +71,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
     )
     for index, obj in enumerate(targets):
         directory = out / "incremental" / obj.object_id
-        log = RecordLog(directory / "attempts.jsonl")
+        log = RecordLog(directory / "attempts.jsonl", settings)
         db = open_or_create_database(directory / "experiences", model, Path(model_path))
         if len(db) == 0:
             db.import_file(snapshot)

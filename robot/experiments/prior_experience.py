@@ -19,7 +19,13 @@ from tqdm import tqdm
 from dgcmjax.experience.offline import annotation_grasp
 from render.objects import ObjectModel
 from robot.execution import check_grasp, execute_grasp
-from robot.experiments.records import protocol_objects
+from robot.experiments.records import (
+    PRIOR_FIELDS,
+    keep_settings,
+    protocol_objects,
+    run_settings,
+    settings_path,
+)
 from robot.methods import Observation, make_method
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
@@ -188,10 +194,14 @@ def annotation_holds(scene: Scene, view_seed: int, T_cam_grasp: np.ndarray, widt
 
 
 def prior_experience(config: ml_collections.ConfigDict, model, model_path: str, out: Path):
-    """The protocol's experience database in ``out/experiences`` (built once, then reused)."""
+    """The protocol's experience database in ``out/experiences`` (built once, then reused; only
+    with the config's :data:`PRIOR_FIELDS` it was started with, which ``keep_settings`` checks)."""
     objects = protocol_objects(config.objects, config.experience_instances, config.library_seed)
+    directory = Path(out) / "experiences"
+    settings = run_settings(config, PRIOR_FIELDS)
+    keep_settings(settings_path(directory), settings, directory, int(directory.exists()))
     return build_experience_database(
-        Path(out) / "experiences",
+        directory,
         model,
         Path(model_path),
         objects,

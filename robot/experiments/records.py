@@ -61,15 +61,102 @@ def _parses(line: str) -> bool:
     return True
 
 
+#: The config fields a trial's outcome depends on, given its id and the prior experience
+#: (:data:`PRIOR_FIELDS`): ``poses_per_object`` only adds trials, and a trial's seed depends on
+#: its object's place in the objects run (kept as ``objects``).
+TRIAL_FIELDS = (
+    "target_instances",
+    "library_seed",
+    "seed",
+    "depth_noise",
+    "transfer_roi_share",
+    "transfer_object_icp",
+    "max_candidates",
+)
+#: The same for an incremental attempt (``incremental_attempts`` only adds attempts).
+INCREMENTAL_FIELDS = (
+    *TRIAL_FIELDS,
+    "incremental_objects",
+    "incremental_instances",
+    "incremental_baseline",
+    "switch_distance",
+)
+#: The config fields the prior experience database (``OUT/experiences``) is built from.
+PRIOR_FIELDS = (
+    "objects",
+    "experience_instances",
+    "experience_views",
+    "experience_grasps",
+    "experience_trials",
+    "experience_baseline",
+    "verify_annotations",
+    "library_seed",
+    "seed",
+    "depth_noise",
+)
+
+
+def run_settings(config: ml_collections.ConfigDict, fields: Sequence[str], **extra) -> dict:
+    """The ``fields`` of ``config`` and ``extra`` as JSON values: what a result was made with."""
+    chosen = {name: config[name] for name in fields} | extra
+    return json.loads(json.dumps(chosen))
+
+
+def keep_settings(where: Path, settings: dict, results: Path, existing: int) -> None:
+    """Write ``settings`` to ``where`` while ``results`` (a log or database) holds nothing
+    (``existing == 0``); otherwise check them against those kept (results made before settings
+    were kept are taken as they are).
+
+    Raises:
+        ValueError: ``results`` were made with other settings (the message names each).
+    """
+    from render.tempfiles import replace_atomic
+
+    if not existing:
+        where.parent.mkdir(parents=True, exist_ok=True)
+        replace_atomic(where, (json.dumps(settings, indent=1) + "\n").encode())
+        return
+    if not where.exists():
+        return
+    before = json.loads(where.read_text())
+    changed = [
+        f"{name} {before.get(name)!r} then, {settings.get(name)!r} now"
+        for name in sorted(before.keys() | settings.keys())
+        if before.get(name) != settings.get(name)
+    ]
+    if changed:
+        raise ValueError(
+            f"{results} was made with other settings ({'; '.join(changed)}): pass a fresh "
+            f"--out, or delete {results} and {where} to make it again"
+        )
+
+
+def settings_path(results: Path) -> Path:
+    """Where the settings of ``results`` are kept: ``trials-dgcm.jsonl`` ->
+    ``trials-dgcm.settings.json``, ``experiences`` -> ``experiences.settings.json``."""
+    return results.with_name(results.name.removesuffix(".jsonl") + ".settings.json")
+
+
 class RecordLog:
     """Append-only JSON-lines file of trial records. A torn last line (a run killed mid-write)
-    is dropped on opening, so the next record starts on a line of its own."""
+    is dropped on opening, so the next record starts on a line of its own.
 
-    def __init__(self, path: Path) -> None:
+    With ``settings`` (:func:`run_settings`), the log resumes only under the settings it was
+    started with (:func:`keep_settings`, kept at :func:`settings_path`).
+
+    Raises:
+        ValueError: the log holds records run with other settings (the message names them).
+    """
+
+    def __init__(self, path: Path, settings: dict | None = None) -> None:
         self.path = Path(path)
         self.records: dict[str, dict] = {}
-        if not self.path.exists():
-            return
+        if self.path.exists():
+            self._read()
+        if settings is not None:
+            keep_settings(settings_path(self.path), settings, self.path, len(self.records))
+
+    def _read(self) -> None:
         text = self.path.read_text()
         lines = text.splitlines()
         for line in lines:

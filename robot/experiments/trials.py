@@ -15,8 +15,10 @@ from tqdm import tqdm
 from robot.experiments.candidate_log import CandidateLog
 from robot.experiments.prior_experience import load_model_and_store
 from robot.experiments.records import (
+    TRIAL_FIELDS,
     RecordLog,
     protocol_objects,
+    run_settings,
     stage_medians,
     success_table,
     transfer_settings,
@@ -66,16 +68,25 @@ def run_trials(
     """The trial protocol for one method; returns the JSON summary (see evaluate.py). With
     ``log_candidates``, every trial's candidate sets go to ``OUT/candidates-<method>.jsonl``
     (:mod:`robot.experiments.candidate_log`)."""
+    from dgcmjax.network.loading import model_fingerprint
+
     out = Path(out)
     spec = objects or config.objects
     targets = protocol_objects(spec, config.target_instances, config.library_seed)
+    uses_model = method_name in ("dgcm", "fused") and model_path and Path(model_path).is_file()
+    settings = run_settings(
+        config,
+        TRIAL_FIELDS,
+        objects=spec,
+        model=model_fingerprint(model_path) if uses_model else None,
+    )
+    log = RecordLog(out / f"trials-{method_name}.jsonl", settings)  # before any work
     model, store = load_model_and_store(config, method_name, model_path, out)
     method = make_method(method_name, model, store, transfer_settings(config))
     if log_candidates:
         method = CandidateLog(
             method, out / f"candidates-{method_name}.jsonl", config.max_candidates
         )
-    log = RecordLog(out / f"trials-{method_name}.jsonl")
     frames: list[np.ndarray] = []
     started, ran = time.perf_counter(), 0
     total = len(targets) * config.poses_per_object
