@@ -359,3 +359,31 @@ def test_remember_mirror_stores_the_view_and_its_mirror_as_two_groups(tmp_path, 
         assert (row.mask == want.mask).all() and (row.roi == want.roi).all()
     assert rows[0].depth is None
     assert grasp_error(rows[0].T_cam_grasp, v.T_cam_grasp)[1] > 1.0  # not the view as seen
+
+
+def test_a_group_removed_between_search_and_read_is_searched_again(tmp_path, database, views):
+    """Another process removes the nearest group after the search found it and before its rows
+    were read: the proposal searches again and uses the rows that are left."""
+    import shutil
+
+    model = load_model(BUNDLED_MODEL)
+    shutil.copytree(database, tmp_path / "db")
+    fingerprint = model_fingerprint(BUNDLED_MODEL)
+    robot, other = (ExperienceDB.open(tmp_path / "db", fingerprint) for _ in range(2))
+    search = robot.knn
+    removed = []
+
+    def search_then_lose_the_nearest(query, k=10):
+        ids, distances = search(query, k)
+        if not removed:
+            removed.append(other.get(int(ids.ravel()[0])).group)
+            other.remove_group(removed[0])
+        return ids, distances
+
+    robot.knn = search_then_lose_the_nearest
+    v = views[1][1]
+    result = GraspProposer(model, robot).propose(v.depth, v.mask, HSR_HEAD.K)
+    assert removed and all(e.group != removed[0] for e in result.experiences)
+    assert len(result.experiences) == len(robot) == 5  # the can's group is what is left
+    robot.close()
+    other.close()

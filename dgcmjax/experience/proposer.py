@@ -33,6 +33,7 @@ from dgcmjax.experience.transfer import (
 from render.preprocess import Crop, preprocess
 
 NEAREST_K = 10  # paper: experiences retrieved per input
+RETRIEVE_ATTEMPTS = 3  # searches a proposal makes while other processes remove what it found
 
 
 def refit_widths(
@@ -158,6 +159,20 @@ class GraspProposer:
         c_e, skips = self.model.encode_vdnoc(np.stack([e.vdnoc for e in experiences]))
         return f_e, c_e, skips
 
+    def retrieve(self, descriptor: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[Experience]]:
+        """(ids (k,), distances (k,), rows) of the ``k`` experiences nearest the (D,)
+        ``descriptor``. A search is made again when rows it found were removed before they were
+        read (another process's ``experience_db remove``); the search then sees the removal."""
+        attempts = RETRIEVE_ATTEMPTS
+        while True:
+            ids, distances = (np.asarray(a).reshape(-1) for a in self.store.knn(descriptor, self.k))
+            try:
+                return ids, distances, self.store.get_many(ids)
+            except KeyError:
+                attempts -= 1
+                if not attempts:
+                    raise
+
     def propose(self, depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> ProposalResult:
         """Scored grasps for the object ``mask`` of a depth image (see the module docstring).
 
@@ -181,8 +196,7 @@ class GraspProposer:
         tick("preprocess")
         f_i, geometry_skips = self.model.encode_geometry(crop.normals[None])
         tick("encode")
-        ids, distances = (np.asarray(a).reshape(-1) for a in self.store.knn(f_i[0], self.k))
-        experiences = self.store.get_many(ids)
+        ids, distances, experiences = self.retrieve(f_i[0])
         tick("retrieve")
         S = crop.mask.shape[0]
         predicted = np.zeros((0, S, S, 3), np.float32)
