@@ -104,14 +104,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    if not (args.dir / DB_FILE).exists():
-        meta = file_meta(args.file)
-        db = ExperienceDB.create(
-            args.dir, meta["model_fingerprint"], int(meta["descriptor_dim"]), int(meta["crop_size"])
-        )
-        print(f"created {db.path} for model {db.model_fingerprint}")
-    else:
-        db = ExperienceDB.open(args.dir)
+    existed = (args.dir / DB_FILE).exists()
+    meta = file_meta(args.file)
+    # open_or_create: two imports racing into a new DIR share the one database made first.
+    db = ExperienceDB.open_or_create(
+        args.dir, meta["model_fingerprint"], int(meta["descriptor_dim"]), int(meta["crop_size"])
+    )
+    if not existed:
+        print(f"new database {db.path} for model {db.model_fingerprint}")
     with db:
         n = db.import_file(args.file)
         total = len(db.groups())

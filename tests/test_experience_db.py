@@ -535,6 +535,28 @@ def test_cli_list_export_import(db, tmp_path, capsys):
     assert err.startswith("error: ") and "does not exist" in err and "Traceback" not in err
 
 
+def test_two_imports_racing_into_a_new_directory_share_one_database(db, tmp_path):
+    """Two processes import the same export into a directory neither finds: both succeed, one
+    database is made, each group once (the second import skips the uids the first brought)."""
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(21)
+    for _ in range(3):
+        db.add_group(random_group(rng))
+    exported = db.export(tmp_path / "share.sqlite")
+    target = tmp_path / "new"
+    command = [sys.executable, "-m", "dgcmjax.experience_db", "import", str(exported), str(target)]
+    runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+    runs.append(
+        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    )
+    outcomes = [(run.wait(timeout=120), *run.communicate()) for run in runs]
+    assert [rc for rc, _, _ in outcomes] == [0, 0], outcomes
+    with ExperienceDB.open(target, model_fingerprint=FINGERPRINT) as merged:
+        assert len(merged.groups()) == 3 and len(merged) == len(db)
+
+
 # --------------------------------------------------------------------------- bad rows, removal
 
 
