@@ -160,3 +160,32 @@ def test_the_prior_experience_is_reused_only_under_the_settings_it_was_built_wit
     with pytest.raises(ValueError, match="experience_views 1 then, 3 now"):
         prior_experience(changed, None, str(BUNDLED_MODEL), tmp_path)
     assert list(directory.iterdir()) == []  # refused before anything was built
+
+
+def test_semantic_runs_on_two_mugs_and_accounts_for_every_view():
+    """``evaluate.py semantic`` end to end on two mugs, one handle experience each (stored
+    mirrored too), two queries each: every view rendered is a query, an experience, unused or
+    counted as hiding its handle, and the summary says how it was run."""
+    import dataclasses
+
+    from configs.loader import load_config
+    from dgcmjax.network.loading import HANDLES_MODEL
+    from robot.experiments.semantic import run_semantic
+
+    config = load_config(
+        SMOKE,
+        [
+            "--config.target_instances=(5,6)",
+            "--config.semantic_experiences_per_mug=1",
+            "--config.semantic_queries_per_mug=2",
+        ],
+    )
+    summary = run_semantic(config, str(HANDLES_MODEL))
+    assert summary["queries"] == 4 and summary["experiences_per_mug"] == 1
+    assert summary["mirrored_experiences"] and summary["depth_noise"]
+    assert summary["transfer"] == json.loads(json.dumps(dataclasses.asdict(DEFAULT_SETTINGS)))
+    used = summary["queries"] + 2 * summary["experiences_per_mug"]
+    accounted = used + summary["views_with_handle_visible_unused"]
+    assert accounted + summary["views_with_handle_hidden"] == sum(summary["views_per_mug"])
+    assert 0 <= summary["on_handle_hits"] <= summary["on_handle_position_hits"] <= 4
+    assert summary["on_handle"] == summary["on_handle_hits"] / 4
