@@ -189,3 +189,21 @@ def test_semantic_runs_on_two_mugs_and_accounts_for_every_view():
     assert accounted + summary["views_with_handle_hidden"] == sum(summary["views_per_mug"])
     assert 0 <= summary["on_handle_hits"] <= summary["on_handle_position_hits"] <= 4
     assert summary["on_handle"] == summary["on_handle_hits"] / 4
+
+
+def test_a_run_of_some_protocol_objects_repeats_the_protocols_trials():
+    """Trial seeds follow an object's place in the protocol, not in the run: ``--objects mug``
+    runs the protocol's mug trials; an object outside it keeps its seeds whatever runs with it."""
+    from configs.loader import load_config
+    from robot.experiments.trials import seed_indices, trial_seed
+
+    config = load_config(SMOKE, [])  # the protocol: can-005, mug-005
+
+    def run(spec: str) -> list[int]:
+        return seed_indices(config, protocol_objects(spec, (5,), 0), spec)
+
+    assert run("can,mug") == [0, 1]
+    assert run("mug") == [1] and run("mug,can") == [1, 0]
+    jar = run("jar")
+    assert jar[0] >= 2 and run("can,jar") == [0, *jar] and run("jar,mug") == [*jar, 1]
+    assert trial_seed(config, run("mug")[0], 1) == trial_seed(config, run("can,mug")[1], 1)

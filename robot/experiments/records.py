@@ -62,8 +62,8 @@ def _parses(line: str) -> bool:
 
 
 #: The config fields a trial's outcome depends on, given its id and the prior experience
-#: (:data:`PRIOR_FIELDS`): ``poses_per_object`` only adds trials, and a trial's seed depends on
-#: its object's place in the objects run (kept as ``objects``).
+#: (:data:`PRIOR_FIELDS`): ``poses_per_object`` only adds trials, and ``--objects`` only picks
+#: them (a trial's seed follows its object's place in the protocol, ``trials.seed_indices``).
 TRIAL_FIELDS = (
     "target_instances",
     "library_seed",

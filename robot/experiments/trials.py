@@ -5,6 +5,8 @@ resumes), a success table."""
 from __future__ import annotations
 
 import time
+import zlib
+from collections.abc import Sequence
 from pathlib import Path
 
 import ml_collections
@@ -12,6 +14,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from render.objects import ObjectModel
 from robot.experiments.candidate_log import CandidateLog
 from robot.experiments.prior_experience import load_model_and_store
 from robot.experiments.records import (
@@ -32,6 +35,29 @@ from robot.trial import TrialRecord, run_trial
 def trial_seed(config: ml_collections.ConfigDict, object_index: int, pose: int) -> int:
     """The seed of a trial: the same for every method (same pose, same noise)."""
     return int(config.seed) * 1_000_003 + 1009 * object_index + pose
+
+
+def seed_indices(
+    config: ml_collections.ConfigDict, targets: Sequence[ObjectModel], spec: str
+) -> list[int]:
+    """Each of the ``targets`` of the objects ``spec``: its ``object_index`` for
+    :func:`trial_seed`, its place among the protocol's targets (``config.objects`` at
+    ``config.target_instances``), so that a run of some of them (``--objects mug``) repeats the
+    protocol's very trials; an object outside the protocol gets an index after them from a hash
+    of its id, whatever else is run with it."""
+    if spec == config.objects:
+        return list(range(len(targets)))
+    protocol = (
+        protocol_objects(config.objects, config.target_instances, config.library_seed)
+        if config.objects
+        else []
+    )
+    place = {obj.object_id: k for k, obj in enumerate(protocol)}
+    outside = len(protocol) + 1
+    return [
+        place.get(obj.object_id, outside + zlib.crc32(obj.object_id.encode()) % 100_000)
+        for obj in targets
+    ]
 
 
 def replay_fields(scene: Scene, record: TrialRecord, phases: dict[str, list[float]]) -> dict:
@@ -75,10 +101,7 @@ def run_trials(
     targets = protocol_objects(spec, config.target_instances, config.library_seed)
     uses_model = method_name in ("dgcm", "fused") and model_path and Path(model_path).is_file()
     settings = run_settings(
-        config,
-        TRIAL_FIELDS,
-        objects=spec,
-        model=model_fingerprint(model_path) if uses_model else None,
+        config, TRIAL_FIELDS, model=model_fingerprint(model_path) if uses_model else None
     )
     log = RecordLog(out / f"trials-{method_name}.jsonl", settings)  # before any work
     model, store = load_model_and_store(config, method_name, model_path, out)
@@ -91,7 +114,7 @@ def run_trials(
     started, ran = time.perf_counter(), 0
     total = len(targets) * config.poses_per_object
     bar = tqdm(total=total, desc=f"trials ({method_name})", unit="trial")
-    for index, obj in enumerate(targets):
+    for index, obj in zip(seed_indices(config, targets, spec), targets, strict=True):
         pending = [
             p for p in range(config.poses_per_object) if f"{obj.object_id}/{p}" not in log.records
         ]
