@@ -18,6 +18,7 @@ import pytest
 
 from dgcmjax.experience import database
 from dgcmjax.experience.database import SCHEMA_VERSION, ExperienceDB, ExperienceDBError
+from dgcmjax.experience.database.rows import encode_group
 from dgcmjax.experience.knn import DescriptorIndex
 from dgcmjax.experience.record import Experience
 from dgcmjax.experience_db import main
@@ -454,7 +455,7 @@ def test_a_reader_sees_committed_groups_only_and_whole(db):
     with ExperienceDB.open(db.path.parent, readonly=True) as reader:
         assert len(reader) == 0 and reader.knn(np.zeros(D), 3)[0].shape == (1, 0)
         rows = random_group(rng)
-        encoded = database._encode_group(rows, S, D)
+        encoded = encode_group(rows, S, D)
         with db._write() as conn:  # a transaction held open: the reader must not see its rows
             db._insert_group(conn, [("uid", time.time(), e) for e in encoded])
             assert len(reader) == 0 and reader.groups() == []
@@ -817,13 +818,13 @@ def test_export_to_a_full_disk_names_the_output_and_keeps_the_old_export(
                 conn.execute("PRAGMA max_page_count = 8")
             return conn
 
-        monkeypatch.setattr(database.sqlite3, "connect", small_target)
+        monkeypatch.setattr(sqlite3, "connect", small_target)
     else:
 
         def fsync(fd):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-        monkeypatch.setattr(database.os, "fsync", fsync)
+        monkeypatch.setattr(os, "fsync", fsync)
     with pytest.raises(ExperienceDBError) as e:
         db.export(out)
     message = str(e.value)
