@@ -26,6 +26,7 @@ from render.objects import (
     make_procedural,
     parse_objects,
     procedural_classes,
+    shapes,
 )
 from render.objects.spec import SpecItem, parse_spec
 
@@ -201,13 +202,13 @@ def test_mesh_vertices_are_spread_evenly():
 
 def test_extrude_falls_back_to_exact_triangulation(monkeypatch):
     # force the fallback path of the cap triangulation: still a closed prism of the right volume
-    monkeypatch.setattr(procedural, "_covers_exactly", lambda *args: False)
+    monkeypatch.setattr(shapes, "_covers_exactly", lambda *args: False)
     from shapely.geometry import Polygon
 
     outline = Polygon(
         [(0, 0), (0.1, 0), (0.1, 0.05), (0.06, 0.05), (0.05, 0.01), (0.04, 0.05), (0, 0.05)]
     )
-    prism = procedural.extrude(outline, 0.02, SPACING)
+    prism = shapes.extrude(outline, 0.02, SPACING)
     assert prism.is_watertight and prism.volume == pytest.approx(outline.area * 0.02, rel=1e-9)
 
 

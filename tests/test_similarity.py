@@ -10,6 +10,7 @@ from conftest import REPO, SMOKE, TINY_FLAGS
 from shapely.geometry import box
 
 import render.objects.procedural as procedural
+import render.objects.shapes as shapes
 from configs.loader import load_config
 from render.generate import main
 from render.objects import make_procedural, procedural_classes
@@ -78,9 +79,9 @@ def test_a_chamfer_or_a_rim_makes_another_shape():
     """A box against the same box with its vertical edges chamfered 10 % of the short side (the
     library's least), a cylinder against the largest can with the smallest rims (4 mm wide,
     2-3 mm recesses): the features move part of the surface several hundredths of the box."""
-    plain = procedural.extrude(box(-0.05, -0.03, 0.05, 0.03), 0.08, SPACING)
-    chamfered = procedural.extrude(procedural.box_outline(0.1, 0.06, 0.006, False), 0.08, SPACING)
-    cylinder = procedural.revolve(
+    plain = shapes.extrude(box(-0.05, -0.03, 0.05, 0.03), 0.08, SPACING)
+    chamfered = shapes.extrude(procedural.box_outline(0.1, 0.06, 0.006, False), 0.08, SPACING)
+    cylinder = shapes.revolve(
         np.array([(0.0, 0.0), (0.052, 0.0), (0.052, 0.16), (0.0, 0.16)]), SPACING
     )
     rims = {
@@ -89,7 +90,7 @@ def test_a_chamfer_or_a_rim_makes_another_shape():
         "neck_radius": 0.052, "neck_height": 0.0, "bead_heights": [], "bead_depth": 0.002,
         "bead_half_width": 0.003,
     }  # fmt: skip
-    rimmed = procedural.revolve(procedural.can_profile(rims), SPACING)
+    rimmed = shapes.revolve(procedural.can_profile(rims), SPACING)
     assert scale_equivalent_pairs([plain, chamfered, cylinder, rimmed]) == []
     box_gap = shape_distance(shape_signature(plain), shape_signature(chamfered))
     rim_gap = shape_distance(shape_signature(cylinder), shape_signature(rimmed))
