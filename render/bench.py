@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from configs.loader import ConfigError, config_command_line, load_config
-from render.generate import generate, prepare
+from render.dataset_plan import prepare
+from render.generate import generate
 from render.manifest import DatasetError, read_manifest
 from render.objects import MeshFileError, ObjectSpecError
 from render.shards import ShardReader, shard_name

@@ -12,7 +12,8 @@ from conftest import REPO, SMOKE, TINY_FLAGS, tiny_data_config
 
 from configs.loader import ConfigError
 from render.dataset import open_dataset
-from render.generate import check_num_shards, generate, main, parse_shard_indices
+from render.dataset_plan import check_num_shards, parse_shard_indices
+from render.generate import generate, main
 from render.objects import MeshFileError
 
 

@@ -183,7 +183,7 @@ def test_a_task_reuses_stored_objects_and_refuses_foreign_ones(tmp_path, tiny_da
 def test_objects_another_config_publishes_meanwhile_stop_the_manifest(tmp_path):
     """Task A plans (seed 0) while task B (seed 5) publishes its objects into the same directory:
     A refuses before writing a manifest that would describe B's objects."""
-    from render.generate import plan_dataset, publish
+    from render.dataset_plan import plan_dataset, publish
 
     out = tmp_path / "data"
     plan = plan_dataset(tiny_data_config(), out, show_progress=False)

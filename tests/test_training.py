@@ -12,7 +12,7 @@ from conftest import REPO
 from configs.loader import load_config
 from dgcmjax.training.loop import data_config_of, ensure_dataset, train
 from dgcmjax.training.train_step import TrainingError
-from render.generate import check_config
+from render.dataset_plan import check_config
 from render.pairs import is_positive_pair
 
 SMOKE = REPO / "configs" / "train" / "smoke.py"
