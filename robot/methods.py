@@ -28,6 +28,7 @@ from robot.levelling import levelled
 from robot.segmentation import Segmentation
 
 METHODS = ("dgcm", "antipodal", "heightmap", "fused")
+MODEL_METHODS = ("dgcm", "fused")  # the methods that need a model and an experience database
 
 
 @dataclass
@@ -202,7 +203,7 @@ def make_method(name: str, model=None, store=None, settings: TransferSettings = 
         )
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
-    if name in ("dgcm", "fused") and (model is None or store is None):
+    if name in MODEL_METHODS and (model is None or store is None):
         raise ValueError(f"method {name!r} needs a model (--model) and an experience database")
     if name == "dgcm":
         return DgcmMethod(model, store, settings)

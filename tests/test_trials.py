@@ -155,7 +155,7 @@ def test_the_prior_experience_is_reused_only_under_the_settings_it_was_built_wit
     built = load_config(SMOKE, [])
     directory = tmp_path / "experiences"
     directory.mkdir()  # as a first run leaves it, its settings beside it
-    keep_settings(settings_path(directory), run_settings(built, PRIOR_FIELDS), directory, 0)
+    keep_settings(settings_path(directory), run_settings(built, PRIOR_FIELDS), directory, False)
     changed = load_config(SMOKE, ["--config.experience_views=3"])
     with pytest.raises(ValueError, match="experience_views 1 then, 3 now"):
         prior_experience(changed, None, str(BUNDLED_MODEL), tmp_path)

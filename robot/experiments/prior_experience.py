@@ -26,7 +26,7 @@ from robot.experiments.records import (
     run_settings,
     settings_path,
 )
-from robot.methods import Observation, make_method
+from robot.methods import MODEL_METHODS, Observation, make_method
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
 from robot.trial import observe, run_trial
@@ -199,7 +199,7 @@ def prior_experience(config: ml_collections.ConfigDict, model, model_path: str, 
     objects = protocol_objects(config.objects, config.experience_instances, config.library_seed)
     directory = Path(out) / "experiences"
     settings = run_settings(config, PRIOR_FIELDS)
-    keep_settings(settings_path(directory), settings, directory, int(directory.exists()))
+    keep_settings(settings_path(directory), settings, directory, directory.exists())
     return build_experience_database(
         directory,
         model,
@@ -227,7 +227,7 @@ def success_recorder(db, model, obj: ObjectModel, trial_id: str):
 
 def load_model_and_store(config, method: str, model_path: str | None, out: Path):
     """(model, experience database) for methods that need them, else (None, None)."""
-    if method not in ("dgcm", "fused"):
+    if method not in MODEL_METHODS:
         return None, None
     from dgcmjax.network.loading import load_model
 

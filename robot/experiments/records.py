@@ -102,9 +102,9 @@ def run_settings(config: ml_collections.ConfigDict, fields: Sequence[str], **ext
     return json.loads(json.dumps(chosen))
 
 
-def keep_settings(where: Path, settings: dict, results: Path, existing: int) -> None:
+def keep_settings(where: Path, settings: dict, results: Path, has_results: bool) -> None:
     """Write ``settings`` to ``where`` while ``results`` (a log or database) holds nothing
-    (``existing == 0``); otherwise check them against those kept (results made before settings
+    (not ``has_results``); otherwise check them against those kept (results made before settings
     were kept are taken as they are).
 
     Raises:
@@ -112,7 +112,7 @@ def keep_settings(where: Path, settings: dict, results: Path, existing: int) -> 
     """
     from render.tempfiles import replace_atomic
 
-    if not existing:
+    if not has_results:
         where.parent.mkdir(parents=True, exist_ok=True)
         replace_atomic(where, (json.dumps(settings, indent=1) + "\n").encode())
         return
@@ -154,7 +154,7 @@ class RecordLog:
         if self.path.exists():
             self._read()
         if settings is not None:
-            keep_settings(settings_path(self.path), settings, self.path, len(self.records))
+            keep_settings(settings_path(self.path), settings, self.path, bool(self.records))
 
     def _read(self) -> None:
         text = self.path.read_text()

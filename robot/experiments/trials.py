@@ -27,7 +27,7 @@ from robot.experiments.records import (
     transfer_settings,
 )
 from robot.experiments.video import write_gif
-from robot.methods import make_method
+from robot.methods import MODEL_METHODS, make_method
 from robot.scene import Scene
 from robot.trial import TrialRecord, run_trial
 
@@ -99,7 +99,7 @@ def run_trials(
     out = Path(out)
     spec = objects or config.objects
     targets = protocol_objects(spec, config.target_instances, config.library_seed)
-    uses_model = method_name in ("dgcm", "fused") and model_path and Path(model_path).is_file()
+    uses_model = method_name in MODEL_METHODS and model_path and Path(model_path).is_file()
     settings = run_settings(
         config, TRIAL_FIELDS, model=model_fingerprint(model_path) if uses_model else None
     )
