@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from dgcmjax.experience.clustering import (
+    aligned_rotation,
     cluster_grasps,
     fuse_scores,
     grasp_distance,
@@ -205,8 +206,11 @@ def test_a_mirrored_group_is_the_mug_seen_at_its_mirrored_pose():
     R = row.T_cam_grasp[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
-    dt, dr = grasp_distance(row.T_cam_grasp, T_mirrored @ handle.T_obj_grasp)
-    assert dt < 1e-9 and dr < 1e-6, (dt, dr)
+    # Equal up to the finger swap, compared as matrices: float64 rounding is ~1e-15 here, and an
+    # angle from arccos near 1 would turn it into ~1e-6 degrees (sqrt of the rounding).
+    truth = T_mirrored @ handle.T_obj_grasp
+    np.testing.assert_allclose(row.T_cam_grasp[:3, 3], truth[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(aligned_rotation(R, truth[:3, :3]), truth[:3, :3], atol=1e-9)
     assert row.roi.sum() >= 0.8 * roi_mask(crop.points, crop.mask, grasp, handle.width).sum()
 
 
