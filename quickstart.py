@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from configs.loader import load_config
-from dgcmjax.network.loading import BUNDLED_MODEL
+from dgcmjax.network.bundled import BUNDLED_MODEL
 from render import bench
 from render.generate import generate
 from render.preview import preview

@@ -33,7 +33,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dgcmjax.experience.offline import RandomViews
-from dgcmjax.network.loading import BUNDLED_MODEL, NUMPY_MODULE, load_model, model_fingerprint
+from dgcmjax.network.bundled import BUNDLED_MODEL
+from dgcmjax.network.loading import NUMPY_MODULE, load_model, model_fingerprint
 from render.camera import HSR_HEAD
 from render.objects import make_procedural, procedural_classes
 

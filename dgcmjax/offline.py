@@ -22,7 +22,7 @@ from dgcmjax.experience.offline import (
     render_views,
 )
 from dgcmjax.experience.transfer import DEFAULT_SETTINGS, TransferSettings
-from dgcmjax.network.loading import BUNDLED_MODEL
+from dgcmjax.network.bundled import BUNDLED_MODEL
 from render.objects import make_procedural
 
 

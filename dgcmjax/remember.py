@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dgcmjax.experience.image_io import InputFileError, parse_intrinsics, read_image
-from dgcmjax.network.loading import BUNDLED_MODEL
+from dgcmjax.network.bundled import BUNDLED_MODEL
 from render.preprocess import PreprocessError
 
 

@@ -28,7 +28,7 @@ import ml_collections
 
 import configs
 from configs.loader import ConfigError, load_config, split_overrides
-from dgcmjax.network.loading import BUNDLED_MODEL, HANDLES_MODEL
+from dgcmjax.network.bundled import BUNDLED_MODEL, HANDLES_MODEL
 from dgcmjax.viewer.server import DEFAULT_HOST, DEFAULT_PORT
 from robot.methods import METHODS
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from configs.loader import load_config
-from dgcmjax.network.loading import BUNDLED_MODEL  # noqa: F401 (tests import it from here)
+from dgcmjax.network.bundled import BUNDLED_MODEL  # noqa: F401 (tests import it from here)
 
 # One persistent XLA compilation cache for the session (set before any test module imports JAX),
 # in-process and in the subprocesses the tests start (they inherit the environment): the same

@@ -169,7 +169,7 @@ def test_semantic_runs_on_two_mugs_and_accounts_for_every_view():
     import dataclasses
 
     from configs.loader import load_config
-    from dgcmjax.network.loading import HANDLES_MODEL
+    from dgcmjax.network.bundled import HANDLES_MODEL
     from robot.experiments.semantic import run_semantic
 
     config = load_config(

@@ -3,7 +3,8 @@
 Both backends load the same exported ``model.npz`` and offer the same methods
 (``encode_geometry``, ``encode``, ``encode_vdnoc``, ``decode``; numpy arrays in and out; see
 :mod:`dgcmjax.network.numpy_model` for the shapes). ``"numpy"`` (the default) needs no JAX;
-``"jax"`` compiles the Flax model with ``jax.jit`` for users with an accelerator.
+``"jax"`` compiles the Flax model with ``jax.jit`` for users with an accelerator. The model files
+shipped in the package: :mod:`dgcmjax.network.bundled`.
 """
 
 from __future__ import annotations
@@ -17,11 +18,6 @@ import numpy as np
 from dgcmjax.network.config import ModelConfig
 
 BACKENDS = ("numpy", "jax")
-#: The bundled small model (64 px, half width), shipped inside the package: every ``--model``'s default.
-BUNDLED_MODEL = Path(__file__).resolve().parents[1] / "models" / "small.npz"
-#: The 128 px quarter-width model of ``configs/train/handles.py``, shipped too: it resolves a
-#: mug's handle (``evaluate.py semantic``'s default), the small model does not.
-HANDLES_MODEL = BUNDLED_MODEL.with_name("handles128.npz")
 NUMPY_MODULE = "dgcmjax.network.numpy_model"  # the module that runs the network with no JAX
 
 

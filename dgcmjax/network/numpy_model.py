@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dgcmjax.network.bundled import BUNDLED_MODEL
 from dgcmjax.network.config import ModelConfig
-from dgcmjax.network.loading import BUNDLED_MODEL
 from dgcmjax.network.padding import max_pool_3x3_s2, same_padding, transpose_same_pad_before
 
 EXPORT_FORMAT = 1  # the version of dgcmjax.export's layout this module reads
