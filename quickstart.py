@@ -86,17 +86,18 @@ def simulated_trials(out: Path) -> None:
 
 
 def propose_from_experience(out: Path) -> None:
-    """Grasps from experience with the bundled model: a database of one view per object, then
-    a proposal for a new view of each (the accuracy at scale: ``python -m dgcmjax.offline``)."""
+    """Grasps from experience with the bundled model: a database of one view per object, then a
+    proposal for a new view of each (the accuracy at scale: ``python -m
+    dgcmjax.commands.transfer_accuracy``)."""
     import shutil
 
+    from dgcmjax.commands.propose import result_json
     from dgcmjax.experience.clustering import grasp_error
     from dgcmjax.experience.database import ExperienceDB
     from dgcmjax.experience.drawing import proposal_sheet
     from dgcmjax.experience.offline import render_views
     from dgcmjax.experience.proposer import GraspProposer
     from dgcmjax.network.loading import load_model, model_fingerprint
-    from dgcmjax.propose import result_json
     from render.camera import HSR_HEAD
     from render.objects import make_procedural
 

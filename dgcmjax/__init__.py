@@ -1,5 +1,6 @@
 """DGCM-Net in JAX/Flax: the network, its training, and grasps from experience.
 
-Sub-packages hold the library (``network``, ``training``, ``experience``); the modules at this
-level are the command lines (``python -m dgcmjax.<command>``).
+Sub-packages hold the library (``network``, ``training``, ``experience``, ``viewer``); the command
+lines are the modules of ``commands`` (``python -m dgcmjax.commands.<command>``), which no
+library module imports.
 """

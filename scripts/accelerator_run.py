@@ -6,12 +6,12 @@
 a command of this project, their output in ``OUT/``:
 
 1. ``render.generate`` of configs/data/paper.py into ``OUT/data`` with every core (MuJoCo EGL);
-2. ``dgcmjax.bench`` of configs/train/paper_gpu.py (``OUT/bench.json``): step time, pairs/s,
-   model FLOPs utilisation against the device's bfloat16 peak and against a matmul in the same
-   run, the loader at one and at W worker processes;
+2. ``dgcmjax.commands.bench_train`` of configs/train/paper_gpu.py (``OUT/bench.json``): step time,
+   pairs/s, model FLOPs utilisation against the device's bfloat16 peak and against a matmul in the
+   same run, the loader at one and at W worker processes;
 3. ``train.py`` for as many steps as fit in M minutes at the slower of the measured step and
    loader rates (``OUT/run``; held-out evaluation at the last step);
-4. ``dgcmjax.export`` to ``OUT/model.npz``; then ``OUT/summary.json``.
+4. ``dgcmjax.commands.export_model`` to ``OUT/model.npz``; then ``OUT/summary.json``.
 
 ``--smoke`` runs the same stages on the smoke configs (a tiny network at 64 px, bfloat16): minutes
 on a CPU, to check the run before it goes to an accelerator.
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     stage(
         "bench",
-        [python, "-m", "dgcmjax.bench", *train, "--steps", "5", "--rounds", "2"]
+        [python, "-m", "dgcmjax.commands.bench_train", *train, "--steps", "5", "--rounds", "2"]
         + ["--loader-workers", str(max(1, args.workers - 2)), "--json", str(out / "bench.json")],
         timings,
     )
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     stage(
         "export",
-        [python, "-m", "dgcmjax.export", "--workdir", str(out / "run"), "--out"]
+        [python, "-m", "dgcmjax.commands.export_model", "--workdir", str(out / "run"), "--out"]
         + [str(out / "model.npz")],
         timings,
     )

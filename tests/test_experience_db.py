@@ -1,4 +1,4 @@
-"""The experience database (dgcmjax.experience.database, its command line dgcmjax.experience_db) and exact descriptor retrieval (dgcmjax.experience.knn)."""
+"""The experience database (dgcmjax.experience.database, its command line dgcmjax.commands.experience_db) and exact descriptor retrieval (dgcmjax.experience.knn)."""
 
 from __future__ import annotations
 
@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dgcmjax.commands.experience_db import main
 from dgcmjax.experience import database
 from dgcmjax.experience.database import SCHEMA_VERSION, ExperienceDB, ExperienceDBError
 from dgcmjax.experience.database.rows import encode_group
 from dgcmjax.experience.knn import DescriptorIndex
 from dgcmjax.experience.record import Experience
-from dgcmjax.experience_db import main
 
 S, D = 16, 8  # crop size and descriptor size of the test databases
 FINGERPRINT = "model-test-1"
@@ -547,7 +547,14 @@ def test_two_imports_racing_into_a_new_directory_share_one_database(db, tmp_path
         db.add_group(random_group(rng))
     exported = db.export(tmp_path / "share.sqlite")
     target = tmp_path / "new"
-    command = [sys.executable, "-m", "dgcmjax.experience_db", "import", str(exported), str(target)]
+    command = [
+        sys.executable,
+        "-m",
+        "dgcmjax.commands.experience_db",
+        "import",
+        str(exported),
+        str(target),
+    ]
     runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
     runs.append(
         subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -617,7 +624,7 @@ def test_check_finds_bad_rows_and_remove_group_takes_them_out(db, capsys):
     with pytest.raises(ExperienceDBError) as e:
         db.check()
     assert f"group {bad}" in str(e.value) and "descriptor of 4 bytes" in str(e.value)
-    assert "python -m dgcmjax.experience_db remove DIR GROUP" in str(e.value)
+    assert "python -m dgcmjax.commands.experience_db remove DIR GROUP" in str(e.value)
     directory = str(db.path.parent)
     assert main(["check", directory]) == 2
     assert f"group {bad}" in capsys.readouterr().err

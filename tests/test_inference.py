@@ -180,7 +180,7 @@ def test_model_file_errors_name_the_fix(tmp_path):
         NumpyDGCMNet(tmp_path / "absent.npz")
     broken = tmp_path / "broken.npz"
     broken.write_bytes(BUNDLED.read_bytes()[:1000])
-    with pytest.raises(ModelFileError, match="dgcmjax.export"):
+    with pytest.raises(ModelFileError, match="dgcmjax.commands.export_model"):
         NumpyDGCMNet(broken)
     other = tmp_path / "other.npz"
     np.savez(other, weights=np.zeros(3))
@@ -281,11 +281,13 @@ def test_broken_model_files_are_refused_on_open_naming_the_array_or_field(tmp_pa
     for backend in ("numpy", "jax"):
         with pytest.raises(ModelFileError, match=message) as e:
             load_model(path, backend)
-        assert str(path) in str(e.value) and "python -m dgcmjax.export" in str(e.value)
+        assert str(path) in str(e.value) and "python -m dgcmjax.commands.export_model" in str(
+            e.value
+        )
 
 
 def test_the_propose_command_reports_a_broken_model_file_in_one_line(tmp_path, capsys):
-    from dgcmjax import propose
+    from dgcmjax.commands import propose
 
     path = _rewritten(tmp_path, BROKEN_MODEL_FILES["wrong kernel shape"][0])
     np.save(tmp_path / "d.npy", np.ones((8, 8), np.float32))

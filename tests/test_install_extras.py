@@ -88,7 +88,7 @@ def test_remember_and_propose_run_without_the_extras(tmp_path):
     common = ["--db", str(tmp_path / "db"), "--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}"]
 
     remember = _run(
-        "dgcmjax.remember",
+        "dgcmjax.commands.remember",
         [
             *common,
             "--depth",
@@ -106,7 +106,7 @@ def test_remember_and_propose_run_without_the_extras(tmp_path):
     out = tmp_path / "grasps.json"
     png = tmp_path / "grasps.png"
     propose = _run(
-        "dgcmjax.propose",
+        "dgcmjax.commands.propose",
         [
             *common,
             "--depth",

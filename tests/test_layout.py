@@ -42,5 +42,7 @@ def test_imports_run_one_way(package):
 
 def test_the_reader_sees_lazy_imports(tmp_path):
     module = tmp_path / "m.py"
-    module.write_text("def f():\n    from robot.scene import Scene\n    import dgcmjax.train\n")
+    module.write_text(
+        "def f():\n    from robot.scene import Scene\n    import dgcmjax.commands.train\n"
+    )
     assert imported_packages(module) == {"robot", "dgcmjax"}

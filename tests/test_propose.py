@@ -7,7 +7,7 @@ import pytest
 from conftest import BUNDLED_MODEL
 from PIL import Image
 
-from dgcmjax import propose
+from dgcmjax.commands import propose
 from dgcmjax.experience.clustering import cluster_grasps, grasp_error
 from dgcmjax.experience.database import ExperienceDB
 from dgcmjax.experience.offline import annotation_grasp, render_views
@@ -162,7 +162,7 @@ def test_float_millimetres_are_refused_by_propose_and_remember(tmp_path, databas
     """A float depth image in millimetres (the object 1 km away if read as metres) is an error
     naming the units and the fix; nothing is proposed or stored. The same depth in uint16
     millimetres is legal and proposes the grasp."""
-    from dgcmjax import remember
+    from dgcmjax.commands import remember
 
     v = views[0][2]
     np.save(tmp_path / "mm.npy", (v.depth * 1000).astype(np.float32))
@@ -237,7 +237,7 @@ def test_top_grasp_is_the_across_body_one():
 
 
 def test_remember_then_propose_from_the_command_line(tmp_path, views, capsys):
-    from dgcmjax import remember
+    from dgcmjax.commands import remember
 
     stored, query = views[1][0], views[1][2]  # two views of the mug
     np.save(tmp_path / "depth.npy", stored.depth)
@@ -330,7 +330,7 @@ def test_a_clusters_opening_is_its_narrowest_member_fitted_at_its_pose():
 def test_remember_mirror_stores_the_view_and_its_mirror_as_two_groups(tmp_path, views, capsys):
     """``--mirror`` writes a second group, labelled, whose rows are the mirrored view's
     (build_group(..., mirror=True)) read back from disk, rolls and all."""
-    from dgcmjax import remember
+    from dgcmjax.commands import remember
     from dgcmjax.experience.record import group_from_image
 
     v = views[1][0]  # the mug

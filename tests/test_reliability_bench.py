@@ -4,8 +4,8 @@ The numpy and JAX backends' descriptors of a query differ by float32 rounding, s
 experiences whose distances to the query differ by less than that come back in either order;
 comparing decoded VD-NOC by rank then compares two different experiences' predictions (the 0.59
 reported from an AMD machine). These tests build such near ties by brute force and check that
-``dgcmjax.bench_infer.backend_agreement`` compares per experience id, reports the neighbour sets
-on their own, and still flags a ranking that no rounding explains.
+``dgcmjax.commands.bench_propose.backend_agreement`` compares per experience id, reports the
+neighbour sets on their own, and still flags a ranking that no rounding explains.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from dgcmjax.bench_infer import backend_agreement
+from dgcmjax.commands.bench_propose import backend_agreement
 
 D, K, S = 16, 5, 8
 

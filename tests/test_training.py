@@ -98,9 +98,9 @@ def test_the_cpu_tuned_step_computes_what_xla_defaults_compute(smoke_data):
 
 
 def test_bench_reports_the_issue_figures_as_medians_of_alternating_rounds(smoke_data, tmp_path):
-    from dgcmjax import bench
+    from dgcmjax.commands import bench_train
 
-    report = bench.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
+    report = bench_train.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
     pairs = report["config"]["pairs_per_batch"]
     assert report["devices"] >= 1 and len(report["rounds"]) == 3
     for r in report["rounds"]:
@@ -333,7 +333,7 @@ import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"
 import json, sys
 from pathlib import Path
-from dgcmjax import train
+from dgcmjax.commands import train
 smoke, fresh, stale = sys.argv[1:4]
 # 8 + 8 pairs over 3 devices: refused before the absent dataset is generated or anything compiles.
 code = train.main(["--config", smoke, "--workdir", fresh, f"--config.data.dir={fresh}/data"])

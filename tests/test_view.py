@@ -1,5 +1,5 @@
-"""The 3D view: proposals (``python -m dgcmjax.view``) and trial replays (``evaluate.py trials
---view``), served by viser and looked at in headless Chromium.
+"""The 3D view: proposals (``python -m dgcmjax.commands.view``) and trial replays (``evaluate.py
+trials --view``), served by viser and looked at in headless Chromium.
 
 The browser checks take a screenshot of the page and find the scene in it: most pixels differ
 from the page's background, and a node of a known colour shows up where a pinhole camera at the
@@ -25,7 +25,7 @@ import pytest
 from conftest import BUNDLED_MODEL, REPO
 from PIL import Image
 
-from dgcmjax import propose, view
+from dgcmjax.commands import propose, view
 from dgcmjax.experience.database import ExperienceDB
 from dgcmjax.experience.offline import render_views
 from dgcmjax.network.loading import load_model, model_fingerprint
@@ -196,8 +196,8 @@ def not_background(image: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def proposal_run(tmp_path_factory) -> Path:
-    """A grasps.json of ``python -m dgcmjax.propose`` for a mug, from a database of two views
-    each of a can and a mug (the query's depth and mask next to it)."""
+    """A grasps.json of ``python -m dgcmjax.commands.propose`` for a mug, from a database of two
+    views each of a can and a mug (the query's depth and mask next to it)."""
     root = tmp_path_factory.mktemp("proposal")
     objects = [make_procedural(name, 5, seed=0) for name in ("can", "mug")]
     views = render_views(objects, views=3, seed=4)
@@ -327,7 +327,7 @@ def test_the_view_command_turns_bad_input_into_one_message(proposal_run, tmp_pat
     cases["missing.json"] = (None, "does not exist")
     cases["not-json.json"] = ("{", "is not a JSON file")
     old = {k: v for k, v in data.items() if k != "query"}
-    cases["old.json"] = (json.dumps(old), "run python -m dgcmjax.propose --json again")
+    cases["old.json"] = (json.dumps(old), "run python -m dgcmjax.commands.propose --json again")
     gone = {**data, "paths": {}, "db": str(tmp_path / "nowhere")}
     cases["gone.json"] = (json.dumps(gone), "is gone")
     moved = {**data, "query": {**data["query"], "mask": str(tmp_path / "nope.npy")}}
@@ -409,7 +409,7 @@ def test_the_view_needs_only_the_infer_and_view_extras(proposal_run):
     }
     blocked = [name for name in extras_only_imports() if name.lower() not in needed]
     assert {"jax", "mujoco", "flax"} <= set(blocked)
-    command = [sys.executable, "-c", BLOCKER, ",".join(blocked), "dgcmjax.view"]
+    command = [sys.executable, "-c", BLOCKER, ",".join(blocked), "dgcmjax.commands.view"]
     with Served([*command, str(proposal_run), "--port", "0"]) as served:
         code = served.stop()
     assert code == 0
@@ -426,7 +426,7 @@ def test_proposals_show_in_a_headless_browser(proposal_run, tmp_path):
         rgb = image.astype(int)
         return (rgb[..., 0] > 180) & (rgb[..., 2] > 180) & (rgb[..., 1] < 120)
 
-    command = [sys.executable, "-m", "dgcmjax.view", str(proposal_run), "--port", "0"]
+    command = [sys.executable, "-m", "dgcmjax.commands.view", str(proposal_run), "--port", "0"]
     with Served(command) as served:
         assert served.url.startswith("http://127.0.0.1:")
         image = screenshot(served.url, tmp_path, lambda im: magenta(im).sum() > 200)

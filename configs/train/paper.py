@@ -22,7 +22,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.model.resnet_blocks = (3, 4)  # ResNet-50's conv2_x, conv3_x
     c.model.descriptor_dim = 256
     c.model.decoder_features = (256, 128, 64, 64, 32)
-    # A local .npz of torchvision ResNet-50 weights (python -m dgcmjax.imagenet); "" = random.
+    # A local .npz of torchvision ResNet-50 weights (python -m dgcmjax.commands.convert_imagenet);
+    # "" = random.
     c.imagenet_weights = ""
     # "float32" or "bfloat16": the dtype convolutions and matmuls run in (activations too);
     # parameters, optimizer state, batch-norm statistics, losses and exported models stay float32.

@@ -2,9 +2,9 @@
 
 64 px crops, half width, ResNet stages of 2 + 2 bottlenecks; the paper's batch of 25 + 25 pairs,
 8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
-Exported with float16 kernels (``dgcmjax.export --kernels float16``) it is the bundled model.
-Quarter width (``--config.model.width=0.25``) trains in half the time to slightly worse held-out
-metrics (docs/results.md, docs/performance.md).
+Exported with float16 kernels (``dgcmjax.commands.export_model --kernels float16``) it is the
+bundled model. Quarter width (``--config.model.width=0.25``) trains in half the time to slightly
+worse held-out metrics (docs/results.md, docs/performance.md).
 """
 
 import ml_collections

@@ -80,7 +80,7 @@ def sheet(rows: Sequence[Sequence[Image.Image]], pad: int = 4) -> Image.Image:
 
 
 def proposal_sheet(result, tile: int = 192, neighbours: int = 4) -> Image.Image:
-    """The PNG of ``python -m dgcmjax.propose``.
+    """The PNG of ``python -m dgcmjax.commands.propose``.
 
     Row 1: the input's normals crop with the chosen grasp; its VD-NOC; then the nearest
     experiences' normals with their grasps (distance in the label). Row 2: the input with the ROI

@@ -20,7 +20,7 @@ always re-ranked), so the result never depends on how well the grid fits; only t
 Below ``quantise_min_rows`` rows, and when k is a large fraction of N, every row is compared
 exactly. Compiled code is cached next to this file on first use (numba, as ``render.kernels``).
 
-``python -m dgcmjax.knn`` benchmarks it against a plain numpy search.
+``python -m dgcmjax.commands.bench_knn`` benchmarks it against a plain numpy search.
 """
 
 from __future__ import annotations

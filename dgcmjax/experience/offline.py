@@ -1,6 +1,6 @@
 """Offline grasp-transfer accuracy on rendered views (the paper's "Increasing Experience" test).
 
-    python -m dgcmjax.offline [--model M] --json offline.json
+    python -m dgcmjax.commands.transfer_accuracy [--model M] --json offline.json
 
 Objects: instances of the classes can, mug, cup and bottle that the bundled model never saw in
 training (by default instance 5, the one ``configs/data/small.py`` holds out, and instances 6

@@ -264,8 +264,8 @@ class TransferFailure:
 
 @dataclass(frozen=True)
 class TransferSettings:
-    """How grasps are carried over (defaults measured with ``python -m dgcmjax.offline`` and
-    ``evaluate.py semantic``; docs/results.md).
+    """How grasps are carried over (defaults measured with ``python -m
+    dgcmjax.commands.transfer_accuracy`` and ``evaluate.py semantic``; docs/results.md).
 
     Attributes:
         theta_c: ROI correspondence threshold, VD-NOC units (paper: 0.3).

@@ -7,7 +7,7 @@ under its own names and layouts (only the layers DGCM-Net uses are read): ``conv
 ``downsample.0.weight`` and ``downsample.1.*`` on the first block of each layer. Make one from
 torchvision's ``resnet50`` weights file (needs ``torch``) with
 
-    python -m dgcmjax.imagenet --torch resnet50-0676ba61.pth --out resnet50_imagenet.npz
+    python -m dgcmjax.commands.convert_imagenet --torch resnet50-0676ba61.pth --out resnet50_imagenet.npz
 
 and train with ``--config.imagenet_weights=resnet50_imagenet.npz``. The weights fit the paper's
 ResNet (width 1.0, blocks (3, 4)) only. Padding differs slightly from torchvision's (XLA's SAME

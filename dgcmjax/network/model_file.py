@@ -1,6 +1,6 @@
 """Export a trained run's weights and network config into one ``.npz`` (no JAX needed to read).
 
-    python -m dgcmjax.export --workdir runs/small --out model.npz [--step N] [--kernels float16]
+    python -m dgcmjax.commands.export_model --workdir runs/small --out model.npz [--step N] [--kernels float16]
 
 Layout: ``format`` (int), ``model_config`` (JSON text of dgcmjax.network.config.ModelConfig), ``step``,
 and one array per variable named ``params/<module path>`` or ``batch_stats/<module path>``

@@ -29,7 +29,7 @@ from dgcmjax.network.bundled import BUNDLED_MODEL
 from dgcmjax.network.config import ModelConfig
 from dgcmjax.network.padding import max_pool_3x3_s2, same_padding, transpose_same_pad_before
 
-EXPORT_FORMAT = 1  # the version of dgcmjax.export's layout this module reads
+EXPORT_FORMAT = 1  # the version of the exported layout (dgcmjax.network.model_file) it reads
 BATCH_NORM_EPSILON = 1e-5  # flax.nnx.BatchNorm's default
 VDNOC_ENCODER_KERNELS = (5, 3, 3, 3, 3)  # dgcmjax.network.flax_model.VdnocEncoder.KERNELS
 VDNOC_ENCODER_FEATURES = (128, 256, 256, 256, 256)  # ... .VdnocEncoder.FEATURES
@@ -136,8 +136,8 @@ class _Weights:
             return np.asarray(self.arrays[name], dtype=np.float32)
         except KeyError:
             raise ModelFileError(
-                f"{self.path} has no array {name!r}: it was not exported by dgcmjax.export from "
-                "this version of the network; export the run again"
+                f"{self.path} has no array {name!r}: it was not exported by "
+                "dgcmjax.commands.export_model from this version of the network; export the run again"
             ) from None
 
     def conv(self, module: str, stride: int = 1, bn: str | None = None) -> Conv:
@@ -227,7 +227,7 @@ def variable_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
 
 def _checked_config(arrays: dict[str, np.ndarray], path: Path) -> ModelConfig:
     """The file's ``model_config``; ModelFileError naming what is wrong with it."""
-    fix = "export the run again with `python -m dgcmjax.export`"
+    fix = "export the run again with `python -m dgcmjax.commands.export_model`"
     entry = arrays["model_config"]
     if entry.dtype.kind != "U" or entry.ndim != 0:
         raise ModelFileError(
@@ -245,7 +245,7 @@ def _checked_config(arrays: dict[str, np.ndarray], path: Path) -> ModelConfig:
 def _check_arrays(cfg: ModelConfig, arrays: dict[str, np.ndarray], path: Path) -> None:
     """ModelFileError unless the file holds exactly the arrays of network ``cfg``, each of its
     shape, floating point and finite; the message names the first array that is not."""
-    fix = "export the run again with `python -m dgcmjax.export`"
+    fix = "export the run again with `python -m dgcmjax.commands.export_model`"
     expected = variable_shapes(cfg)
     missing = sorted(set(expected) - set(arrays))
     extra = sorted(set(arrays) - set(expected) - set(HEADER_ARRAYS))
@@ -277,7 +277,7 @@ def read_model_file(path: str | Path) -> tuple[ModelConfig, dict[str, np.ndarray
     if not path.is_file():
         raise ModelFileError(
             f"model file {path} does not exist: leave --model out for the bundled model "
-            f"({BUNDLED_MODEL}) or pass a file written by `python -m dgcmjax.export`"
+            f"({BUNDLED_MODEL}) or pass a file written by `python -m dgcmjax.commands.export_model`"
         )
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -285,12 +285,13 @@ def read_model_file(path: str | Path) -> tuple[ModelConfig, dict[str, np.ndarray
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
         raise ModelFileError(
             f"{path} is not a readable model file ({error}); export it again with "
-            "`python -m dgcmjax.export`"
+            "`python -m dgcmjax.commands.export_model`"
         ) from None
     if "format" not in arrays or "model_config" not in arrays:
         raise ModelFileError(
             f"{path} is not a dgcmjax model (no format / model_config entries); "
-            "export one with `python -m dgcmjax.export --workdir RUN --out model.npz`"
+            "export one with `python -m dgcmjax.commands.export_model --workdir RUN "
+            "--out model.npz`"
         )
     header = {}
     for name in ("format", "step"):
@@ -298,7 +299,7 @@ def read_model_file(path: str | Path) -> tuple[ModelConfig, dict[str, np.ndarray
         if entry.ndim != 0 or entry.dtype.kind not in "iu":
             raise ModelFileError(
                 f"{path}: {name} must be one integer, got a {entry.dtype} array of shape "
-                f"{entry.shape}: export it again with `python -m dgcmjax.export`"
+                f"{entry.shape}: export it again with `python -m dgcmjax.commands.export_model`"
             )
         header[name] = int(entry)
     if header["format"] != EXPORT_FORMAT:

@@ -3,8 +3,8 @@
 XLA's CPU backend hands some operations to YNNPACK; which ones is the debug option
 ``xla_cpu_experimental_ynn_fusion_type``. Its default includes single convolutions, which run
 slower there than in XLA's own kernels; keeping YNNPACK to dots and reductions
-(:data:`YNN_FUSIONS`) makes the training step faster (``python -m dgcmjax.bench`` reports both
-in one process; figures in docs/performance.md).
+(:data:`YNN_FUSIONS`) makes the training step faster (``python -m dgcmjax.commands.bench_train``
+reports both in one process; figures in docs/performance.md).
 
 The option is experimental: :func:`compiler_options` first compiles a trivial program with it
 and, when this jaxlib does not take it, returns no options (XLA's defaults) and says so in the

@@ -1,10 +1,10 @@
-"""The 3D view of a grasp proposal (``python -m dgcmjax.view grasps.json``).
+"""The 3D view of a grasp proposal (``python -m dgcmjax.commands.view grasps.json``).
 
-What ``python -m dgcmjax.propose --json`` wrote, with the experiences it names read back from
-the database: the query's point cloud (object pixels magenta, the rest of the depth image grey),
-the clustered grasps as grippers coloured by score (viridis, the best yellow), every transferred
-proposal with the input ROI matched to its experience (red), and beside the query each retrieved
-experience's own view (blue), ROI (red) and grasp. A dropdown picks what is shown.
+What ``python -m dgcmjax.commands.propose --json`` wrote, with the experiences it names read back
+from the database: the query's point cloud (object pixels magenta, the rest of the depth image
+grey), the clustered grasps as grippers coloured by score (viridis, the best yellow), every
+transferred proposal with the input ROI matched to its experience (red), and beside the query each
+retrieved experience's own view (blue), ROI (red) and grasp. A dropdown picks what is shown.
 
 Frames: the query's camera frame (OpenCV axes, metres) sits in the view's world frame turned by
 ``shapes.R_WORLD_CAMERA`` (z up, the camera looking along +y); each experience's crop is shown in
@@ -156,7 +156,7 @@ def _existing(path: str | None, base: Path) -> Path | None:
 
 
 def load_proposal_view(path: str | Path, stride: int = 3) -> ProposalView:
-    """Read a grasps.json of ``python -m dgcmjax.propose`` and the experiences it names.
+    """Read a grasps.json of ``python -m dgcmjax.commands.propose`` and the experiences it names.
 
     Raises:
         ViewInputError: a missing or malformed file, a grasps.json written before propose
@@ -172,12 +172,14 @@ def load_proposal_view(path: str | Path, stride: int = 3) -> ProposalView:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ViewInputError(f"{path} is not a JSON file: {error}") from None
     if not isinstance(data, dict) or "proposals" not in data or "grasps" not in data:
-        raise ViewInputError(f"{path} is not the output of python -m dgcmjax.propose --json")
+        raise ViewInputError(
+            f"{path} is not the output of python -m dgcmjax.commands.propose --json"
+        )
     query = data.get("query")
     if not isinstance(query, dict) or not {"depth", "mask", "intrinsics"} <= set(query):
         raise ViewInputError(
             f"{path} does not name the query's depth, mask and intrinsics (written by an older "
-            "dgcmjax.propose): run python -m dgcmjax.propose --json again"
+            "dgcmjax.commands.propose): run python -m dgcmjax.commands.propose --json again"
         )
     points, on_object = query_points(query["depth"], query["mask"], query["intrinsics"], stride)
     try:

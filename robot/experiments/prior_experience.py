@@ -86,7 +86,7 @@ def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
     """Add an annotated (or successful) view to an experience database with its duplicates;
     its ids, or none when the view as seen has fewer object pixels between the fingers than a
     transfer needs (:data:`dgcmjax.experience.transfer.MIN_ROI_POINTS`, the bound
-    ``dgcmjax.remember`` refuses below): such a grasp could never be proposed."""
+    ``dgcmjax.commands.remember`` refuses below): such a grasp could never be proposed."""
     from dgcmjax.experience.record import group_from_image
     from dgcmjax.experience.transfer import MIN_ROI_POINTS
 

@@ -21,11 +21,12 @@ Durability and concurrency: WAL journal with ``synchronous=FULL``, so a committe
 SIGKILL of the writer (and a power cut); a killed writer leaves no partial group. Readers (other
 processes included) never block the writer and each call reads one consistent snapshot. Ids only
 grow (they are never reused), so :meth:`ExperienceDB.knn` keeps a
-:class:`~dgcmjax.knn.DescriptorIndex` in memory and adds just the rows committed since its last
-call; a removal (counted in ``meta``) makes it reload. A database whose directory or file this
-process cannot write (a read-only medium, a copy without permissions) opens read-only.
+:class:`~dgcmjax.experience.knn.DescriptorIndex` in memory and adds just the rows committed since
+its last call; a removal (counted in ``meta``) makes it reload. A database whose directory or file
+this process cannot write (a read-only medium, a copy without permissions) opens read-only.
 
-Its command line is ``python -m dgcmjax.experience_db`` (list, export, import, remove, check).
+Its command line is ``python -m dgcmjax.commands.experience_db`` (list, export, import, remove,
+check).
 """
 
 from dgcmjax.experience.database.errors import ExperienceDBError

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 FIX_CORRUPT = (
-    "restore it from an export (python -m dgcmjax.experience_db import FILE DIR into a new "
-    "directory) or build a new database"
+    "restore it from an export (python -m dgcmjax.commands.experience_db import FILE DIR into a "
+    "new directory) or build a new database"
 )
 
 
 def fix_rows(which: str = "those groups") -> str:
     """How to drop bad groups (``which``: "those groups", "group 7")."""
     return (
-        f"remove {which} (python -m dgcmjax.experience_db remove DIR GROUP, or "
+        f"remove {which} (python -m dgcmjax.commands.experience_db remove DIR GROUP, or "
         "ExperienceDB.remove_group)"
     )
 

@@ -370,8 +370,8 @@ class ExperienceDB:
         except ExperienceDBError as e:
             raise ExperienceDBError(
                 f"cannot import {path}: {e}; nothing was imported. Remove the group from the "
-                "database it was exported from (python -m dgcmjax.experience_db remove DIR "
-                "GROUP) and export it again"
+                "database it was exported from (python -m dgcmjax.commands.experience_db remove "
+                "DIR GROUP) and export it again"
             ) from e
         self._insert_group(conn, [(uid, created, e) for e in rows])
         return 1
@@ -397,7 +397,7 @@ class ExperienceDB:
                 hint = (
                     f"row {group} belongs to group {owner[0]}: remove group {owner[0]}"
                     if owner
-                    else "list the groups with python -m dgcmjax.experience_db list DIR"
+                    else "list the groups with python -m dgcmjax.commands.experience_db list DIR"
                 )
                 raise ExperienceDBError(f"{self.path} has no group {group}: {hint}")
             conn.execute(

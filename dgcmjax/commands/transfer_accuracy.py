@@ -1,6 +1,6 @@
 """Offline grasp-transfer accuracy on rendered views (:mod:`dgcmjax.experience.offline`).
 
-python -m dgcmjax.offline [--model M] --json offline.json
+python -m dgcmjax.commands.transfer_accuracy [--model M] --json offline.json
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from render.objects import make_procedural
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.offline",
+        prog="python -m dgcmjax.commands.transfer_accuracy",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

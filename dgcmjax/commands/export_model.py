@@ -1,6 +1,6 @@
 """Export a trained run's weights and network config into one ``.npz`` (no JAX needed to read).
 
-    python -m dgcmjax.export --workdir runs/small --out model.npz [--step N] [--kernels float16]
+    python -m dgcmjax.commands.export_model --workdir runs/small --out model.npz [--step N] [--kernels float16]
 
 The file's layout: :mod:`dgcmjax.network.model_file`. ``--kernels float16`` halves the file
 (biases and batch norm stay float32; readers cast to float32).
@@ -17,7 +17,7 @@ from dgcmjax.training.export import export
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.export",
+        prog="python -m dgcmjax.commands.export_model",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

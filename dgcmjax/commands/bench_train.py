@@ -1,6 +1,6 @@
 """Training throughput, measured (a benchmark, not a test).
 
-    python -m dgcmjax.bench --config configs/train/small.py --json bench.json [--steps 10] [--rounds 3]
+    python -m dgcmjax.commands.bench_train --config configs/train/small.py --json bench.json [--steps 10] [--rounds 3]
 
 Prints and writes ``pairs_per_s`` (jitted train steps, after compilation, with
 :mod:`dgcmjax.network.xla_cpu`'s ``xla_options``; ``pairs_per_s_xla_defaults``: the same steps compiled
@@ -215,7 +215,9 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser, rest, overrides = config_command_line("python -m dgcmjax.bench", __doc__, argv)
+    parser, rest, overrides = config_command_line(
+        "python -m dgcmjax.commands.bench_train", __doc__, argv
+    )
     parser.add_argument("--json", default=None)
     parser.add_argument("--steps", type=int, default=10, help="timed steps a round")
     parser.add_argument(

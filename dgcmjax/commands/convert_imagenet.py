@@ -1,6 +1,6 @@
 """Convert torchvision's ResNet-50 weights into the ``.npz`` ImageNet initialisation reads.
 
-    python -m dgcmjax.imagenet --torch resnet50-0676ba61.pth --out resnet50_imagenet.npz
+    python -m dgcmjax.commands.convert_imagenet --torch resnet50-0676ba61.pth --out resnet50_imagenet.npz
 
 Needs PyTorch; the format is described in :mod:`dgcmjax.network.imagenet`.
 """
@@ -16,7 +16,7 @@ from dgcmjax.network.imagenet import convert_torch
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.imagenet",
+        prog="python -m dgcmjax.commands.convert_imagenet",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,14 +1,14 @@
 """Store a grasp on your own depth image as an experience (creates the database if absent).
 
-    python -m dgcmjax.remember [--model M] --db DIR --depth depth.png \\
+    python -m dgcmjax.commands.remember [--model M] --db DIR --depth depth.png \\
         --mask mask.png --intrinsics fx,fy,cx,cy --grasp grasp.json [--class-name mug] [--mirror]
 
 ``grasp.json``: ``{"T_cam_grasp": 4x4 (camera frame, OpenCV axes, metres; gripper z = approach,
 x = closing), "width": metres}``. The view is preprocessed as every input is, encoded, and stored
-with its four in-plane-rotated duplicates in one transaction (``python -m dgcmjax.experience_db
-list DIR`` shows it). ``--mirror`` stores the view mirrored left to right as a second group (source
-``<source>:mirrored``): for an object with a plane of mirror symmetry, such as a mug through its
-handle, it is the same grasp seen at another pose.
+with its four in-plane-rotated duplicates in one transaction (``python -m
+dgcmjax.commands.experience_db list DIR`` shows it). ``--mirror`` stores the view mirrored left to
+right as a second group (source ``<source>:mirrored``): for an object with a plane of mirror
+symmetry, such as a mug through its handle, it is the same grasp seen at another pose.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def check_transferable(rows, grasp_path: str | Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.remember",
+        prog="python -m dgcmjax.commands.remember",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,6 +1,6 @@
 """Grasp proposals for your own depth image, from a stored experience database.
 
-    python -m dgcmjax.propose [--model M] --db DIR --depth depth.png \\
+    python -m dgcmjax.commands.propose [--model M] --db DIR --depth depth.png \\
         --mask mask.png --intrinsics fx,fy,cx,cy --json grasps.json [--png grasps.png]
 
 Inputs: depth as ``.npy`` (float metres, or integer millimetres) or a 16-bit ``.png``
@@ -9,7 +9,7 @@ resolution; intrinsics of the depth image in pixels. Output JSON: the clustered 
 (``T_cam_grasp`` 4x4 in the camera frame, OpenCV axes, metres; gripper z = approach, x = closing),
 every transferred proposal with the experience it came from, the experiences that gave none and
 why, the nearest experiences, and the time per stage. Build a database with
-``python -m dgcmjax.experience_db`` (``list``, ``export``, ``import``) or the Python API.
+``python -m dgcmjax.commands.experience_db`` (``list``, ``export``, ``import``) or the Python API.
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ def _write_failure(path: Path, error: OSError) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.propose",
+        prog="python -m dgcmjax.commands.propose",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     summary = {"model": str(args.model), "db": str(args.db), **result_json(result)}
-    summary["query"] = {  # what python -m dgcmjax.view needs to show the input in 3D
+    summary["query"] = {  # what python -m dgcmjax.commands.view needs to show the input in 3D
         "depth": str(Path(args.depth).resolve()),
         "mask": str(Path(args.mask).resolve()),
         "intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],

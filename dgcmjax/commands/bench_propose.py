@@ -1,6 +1,6 @@
 """Inference benchmark: a whole grasp query on the numpy and the JAX path, and retrieval at 1e6.
 
-    python -m dgcmjax.bench_infer [--model M] [--experiences 10000] --json PATH
+    python -m dgcmjax.commands.bench_propose [--model M] [--experiences 10000] --json PATH
 
 Builds an on-disk experience database of ``--experiences`` rows (rendered views of every
 procedural class with their top grasps, each with its four rotated duplicates), then times
@@ -137,7 +137,7 @@ def _differences_are_ties(a, b) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.bench_infer",
+        prog="python -m dgcmjax.commands.bench_propose",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -150,8 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
+    from dgcmjax.commands.bench_knn import benchmark_retrieval
     from dgcmjax.experience.proposer import GraspProposer
-    from dgcmjax.knn import benchmark_retrieval
 
     model_path = Path(args.model)
     numpy_model = load_model(model_path, "numpy")

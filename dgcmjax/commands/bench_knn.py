@@ -1,7 +1,7 @@
 """Retrieval benchmark: exact k-NN (:class:`dgcmjax.experience.knn.DescriptorIndex`) against
 a plain numpy search, on random descriptors.
 
-    python -m dgcmjax.knn [--n 1000000 --dim 256 --k 10 --queries 20]
+    python -m dgcmjax.commands.bench_knn [--n 1000000 --dim 256 --k 10 --queries 20]
 
 prints :func:`benchmark_retrieval` as JSON.
 """
@@ -86,9 +86,11 @@ def benchmark_retrieval(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m dgcmjax.knn``: print :func:`benchmark_retrieval` as one JSON line."""
+    """``python -m dgcmjax.commands.bench_knn``: print :func:`benchmark_retrieval` as one JSON
+    line."""
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.knn", description="Benchmark exact descriptor retrieval."
+        prog="python -m dgcmjax.commands.bench_knn",
+        description="Benchmark exact descriptor retrieval.",
     )
     parser.add_argument("--n", type=int, default=1_000_000, help="stored descriptors")
     parser.add_argument("--dim", type=int, default=256, help="descriptor size")

@@ -1,10 +1,10 @@
 """Inspect and move experience databases (:mod:`dgcmjax.experience.database`).
 
-python -m dgcmjax.experience_db list DIR [--json]
-python -m dgcmjax.experience_db export DIR OUT
-python -m dgcmjax.experience_db import FILE DIR
-python -m dgcmjax.experience_db remove DIR GROUP [GROUP ...]
-python -m dgcmjax.experience_db check DIR
+python -m dgcmjax.commands.experience_db list DIR [--json]
+python -m dgcmjax.commands.experience_db export DIR OUT
+python -m dgcmjax.commands.experience_db import FILE DIR
+python -m dgcmjax.commands.experience_db remove DIR GROUP [GROUP ...]
+python -m dgcmjax.commands.experience_db check DIR
 
 Labels are printed escaped (``\n``, ``\x1b``) where they hold control characters, so a stored
 name can never move the cursor or recolour the terminal.
@@ -140,7 +140,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     """The command line: ``list``, ``export``, ``import``, ``remove``, ``check``."""
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.experience_db", description="Inspect and move experience databases."
+        prog="python -m dgcmjax.commands.experience_db",
+        description="Inspect and move experience databases.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("list", help="the stored grasps and per-class totals")

@@ -1,10 +1,10 @@
 """An interactive 3D view of a grasp proposal in the browser.
 
-    python -m dgcmjax.view grasps.json [--host 127.0.0.1] [--port 8080]
+    python -m dgcmjax.commands.view grasps.json [--host 127.0.0.1] [--port 8080]
 
-``grasps.json`` is what ``python -m dgcmjax.propose --json`` writes; the view reads the query's
-depth and mask files and the experience database it names. It shows the query's point cloud, the
-clustered grasps as grippers coloured by score, each transferred proposal with the input ROI
+``grasps.json`` is what ``python -m dgcmjax.commands.propose --json`` writes; the view reads the
+query's depth and mask files and the experience database it names. It shows the query's point cloud,
+the clustered grasps as grippers coloured by score, each transferred proposal with the input ROI
 matched to its experience, and each experience's own view, ROI and grasp beside the query. The
 command prints the URL and serves until Ctrl-C; on another machine, forward the port
 (``ssh -L 8080:localhost:8080 HOST``) or pass ``--host 0.0.0.0``. Needs viser (``.[view]``).
@@ -20,11 +20,13 @@ from dgcmjax.viewer.server import DEFAULT_HOST, DEFAULT_PORT
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m dgcmjax.view",
+        prog="python -m dgcmjax.commands.view",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("grasps", help="the JSON that python -m dgcmjax.propose --json wrote")
+    parser.add_argument(
+        "grasps", help="the JSON that python -m dgcmjax.commands.propose --json wrote"
+    )
     parser.add_argument(
         "--host", default=DEFAULT_HOST, help=f"address to serve on ({DEFAULT_HOST})"
     )

@@ -1,0 +1,1 @@
+"""The command lines, ``python -m dgcmjax.commands.<name>``: train, export_model, convert_imagenet, propose, remember, experience_db, view, transfer_accuracy, bench_train, bench_propose, bench_knn."""
