@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from dgcmjax.network import grouped
 from dgcmjax.network.batch_norm import BatchNorm
 from dgcmjax.network.config import ModelConfig
 from dgcmjax.network.conv import Conv, SubpixelConvTranspose
@@ -270,18 +271,27 @@ class DGCMNet(nnx.Module):
         return self.geometry(normals)[0]
 
     def __call__(
-        self, normals_i: Array, normals_e: Array, vdnoc_e: Array, decode: int | None = None
+        self,
+        normals_i: Array,
+        normals_e: Array,
+        vdnoc_e: Array,
+        decode: int | None = None,
+        groups: int = 1,
     ):
         """Descriptors f_i, f_e (B, D) and the predicted V_{i;e} (P, S, S, 3), all float32, of
         the first ``decode`` pairs (all when None; training decodes only its positive pairs).
 
-        Both images of every pair go through the geometry encoder as one batch (2B).
+        Both images of every pair go through the geometry encoder as one batch (2B). ``groups``:
+        the batch is that many blocks of rows (one per device) and "first" means first in each
+        block (:mod:`dgcmjax.network.grouped`), so that no row changes device.
         """
         B = normals_i.shape[0]
         P = B if decode is None else decode
-        f, skips = self.geometry(jnp.concatenate([normals_i, normals_e], axis=0))
-        f_i, f_e = f[:B], f[B:]
-        c_e, skips_e = self.vdnoc(vdnoc_e[:P])
-        code = jnp.concatenate([f_i[:P], f_e[:P], c_e], axis=-1)
-        v = self.decoder(code, [s[:P] for s in skips], skips_e)
+        f, skips = self.geometry(grouped.concat([normals_i, normals_e], groups))
+        f_i, f_e = grouped.split(f, [B, B], groups)
+        c_e, skips_e = self.vdnoc(grouped.head(vdnoc_e, P, groups))
+        first = [grouped.head(x, P, groups) for x in (f_i, f_e)]
+        code = jnp.concatenate([*first, c_e], axis=-1)
+        skips_i = [grouped.head(grouped.split(s, [B, B], groups)[0], P, groups) for s in skips]
+        v = self.decoder(code, skips_i, skips_e)
         return f_i, f_e, v
