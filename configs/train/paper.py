@@ -46,4 +46,9 @@ def get_config() -> ml_collections.ConfigDict:
     # Pair batches are made ahead in one thread (0) or in this many worker processes; batch k is
     # the same either way, so this may change on resume.
     c.loader_workers = 0
+    # Where pairs are made: "device" (views decoded once onto the devices, batches built inside
+    # the jitted step), "host" (numpy, dgcmjax.training.batches, in the loader above), or "auto":
+    # "device" when a device's share of the views fits device_dataset_bytes, else "host".
+    c.input_pipeline = "auto"
+    c.device_dataset_bytes = 16 * 2**30  # bytes of views a device may hold (device pipeline)
     return c

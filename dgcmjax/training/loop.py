@@ -20,7 +20,7 @@ import orbax.checkpoint as ocp
 from tqdm import tqdm
 
 from configs.loader import config_to_json, load_config
-from dgcmjax.training import allocator, distributed, train_step
+from dgcmjax.training import allocator, device_pipeline, distributed, train_step
 from dgcmjax.training.batches import AugmentConfig, PairSampler
 from dgcmjax.training.distributed import Processes
 from dgcmjax.training.loader import batches
@@ -136,23 +136,33 @@ def train(
     if main:
         workdir.mkdir(parents=True, exist_ok=True)
         replace_atomic(workdir / "config.json", config_to_json(config).encode())
-        run = {"processes": processes.count}
-        replace_atomic(workdir / train_step.RUN_FILE, json.dumps(run).encode())
     ds = ensure_dataset(config, workdir) if main else None  # made once, by process 0
     distributed.barrier("dataset")
     if ds is None:
         ds = ensure_dataset(config, workdir)
     train_objects, held_objects = split_objects(ds, config.holdout_per_class)
     augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
-    sampler = PairSampler(
-        ds, train_objects, config.batch_positive, config.batch_negative, config.seed, augment
-    )
-    rows = (
-        distributed.local_rows(config.batch_positive, processes),
-        distributed.local_rows(config.batch_negative, processes),
-    )
+    pipeline = device_pipeline.choose(config, ds, train_objects, mesh.devices.size)
+    train_step.check_pipeline(workdir, pipeline, mesh.devices.size)
     graphdef, eval_graphdef, state, optimizer = train_step.build(config)
-    step_fn = train_step.make_step(graphdef, optimizer, mesh)
+    if pipeline == "device":
+        views = device_pipeline.put_views(config, ds, train_objects, mesh)
+        device_step = device_pipeline.make_device_step(
+            graphdef, optimizer, mesh, views, config.seed
+        )
+        say(
+            f"pairs made on the device: {views.bytes_per_device / 2**20:.1f} MiB of views a device",
+            flush=True,
+        )
+    else:
+        sampler = PairSampler(
+            ds, train_objects, config.batch_positive, config.batch_negative, config.seed, augment
+        )
+        rows = (
+            distributed.local_rows(config.batch_positive, processes),
+            distributed.local_rows(config.batch_negative, processes),
+        )
+        host_step = train_step.make_step(graphdef, optimizer, mesh)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     state = jax.device_put(state, replicated)
 
@@ -213,11 +223,23 @@ def train(
         unit="step",
         disable=not (show_progress and main),
     )
+    if main:  # how this run makes its batches, for a resume to keep (train_step.check_pipeline)
+        run = {"processes": processes.count, "input_pipeline": pipeline}
+        if pipeline == "device":
+            run["devices"] = int(mesh.devices.size)
+        replace_atomic(workdir / train_step.RUN_FILE, json.dumps(run).encode())
+    if pipeline == "device":
+        steps = ((k, None) for k in range(start, config.steps))
+    else:
+        steps = batches(sampler, start, config.loader_workers, *rows)
     try:
-        for step, batch in batches(sampler, start, config.loader_workers, *rows):
+        for step, batch in steps:
             if step >= config.steps:
                 break
-            state, metrics = step_fn(state, train_step.shard_batch(batch.arrays(), mesh))
+            if batch is None:
+                state, metrics = device_step(state, views.arrays)
+            else:
+                state, metrics = host_step(state, train_step.shard_batch(batch.arrays(), mesh))
             done = step + 1
             if done % config.log_every == 0 or done == config.steps:
                 metrics = {k: float(distributed.local_value(v)) for k, v in metrics.items()}

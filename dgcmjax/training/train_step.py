@@ -28,7 +28,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from dgcmjax.network import xla_cpu
+from dgcmjax.network import grouped, xla_cpu
 from dgcmjax.network.flax_model import DGCMNet, ModelConfig
 from dgcmjax.training import losses
 
@@ -89,19 +89,22 @@ def build(config: ml_collections.ConfigDict, init_weights: bool = True):
     return graphdef, eval_graphdef, state, optimizer
 
 
-def forward(model: DGCMNet, batch: Batch):
-    """Descriptors of all pairs (positives first), negative labels, and V of the positives."""
-    positives = batch["target"].shape[0]
-    normals_i = jnp.concatenate([batch["normals_i"], batch["negative_i"]], axis=0)
-    normals_e = jnp.concatenate([batch["normals_e"], batch["negative_e"]], axis=0)
-    f_i, f_e, v = model(normals_i, normals_e, batch["vdnoc_e"], decode=positives)
-    negative = jnp.concatenate([jnp.zeros(positives), jnp.ones(batch["negative_i"].shape[0])])
+def forward(model: DGCMNet, batch: Batch, groups: int = 1):
+    """Descriptors of all pairs, negative labels, and V of the positives.
+
+    Rows are the positives then the negatives, block by block over ``groups`` blocks (one per
+    device of the data axis, :mod:`dgcmjax.network.grouped`): no row changes device."""
+    positives, negatives = batch["target"].shape[0], batch["negative_i"].shape[0]
+    normals_i = grouped.concat([batch["normals_i"], batch["negative_i"]], groups)
+    normals_e = grouped.concat([batch["normals_e"], batch["negative_e"]], groups)
+    f_i, f_e, v = model(normals_i, normals_e, batch["vdnoc_e"], decode=positives, groups=groups)
+    negative = grouped.concat([jnp.zeros(positives), jnp.ones(negatives)], groups)
     return f_i, f_e, negative, v
 
 
-def pair_metrics(model: DGCMNet, batch: Batch) -> tuple[dict, jax.Array]:
+def pair_metrics(model: DGCMNet, batch: Batch, groups: int = 1) -> tuple[dict, jax.Array]:
     """Eq. 2-4 terms, VD-NOC error and mean pair distances of a batch, and the predicted V."""
-    f_i, f_e, neg, v = forward(model, batch)
+    f_i, f_e, neg, v = forward(model, batch, groups)
     metric = losses.contrastive_loss(f_i, f_e, neg)
     mask = batch["mask_i"]
     reconstruction = losses.reconstruction_loss(v, batch["target"], mask)
@@ -119,19 +122,25 @@ def pair_metrics(model: DGCMNet, batch: Batch) -> tuple[dict, jax.Array]:
     return metrics, v
 
 
-def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch):
+def loss_and_metrics(graphdef: nnx.GraphDef, params, batch_stats, batch: Batch, groups: int = 1):
     """Eq. 4 on a batch (see dgcmjax.training.batches.PairBatch), its metrics, new statistics."""
     # Fresh variable containers at this trace level (batch norm updates its statistics).
     batch_stats = jax.tree.map(lambda x: x, batch_stats)
     model = nnx.merge(graphdef, params, batch_stats)
-    metrics, _ = pair_metrics(model, batch)
+    metrics, _ = pair_metrics(model, batch, groups)
     return metrics["loss"], (metrics, nnx.state(model, nnx.BatchStat))
 
 
 def _update(
-    graphdef, optimizer, state: State, batch: Batch, reduce: Callable[[Any], Any] = lambda x: x
+    graphdef,
+    optimizer,
+    state: State,
+    batch: Batch,
+    reduce: Callable[[Any], Any] = lambda x: x,
+    groups: int = 1,
 ) -> tuple[State, dict]:
-    grad_fn = jax.value_and_grad(functools.partial(loss_and_metrics, graphdef), has_aux=True)
+    loss_fn = functools.partial(loss_and_metrics, graphdef, groups=groups)
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     (_, (metrics, batch_stats)), grads = grad_fn(state["params"], state["batch_stats"], batch)
     grads, metrics, batch_stats = reduce((grads, metrics, batch_stats))
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
@@ -155,7 +164,7 @@ def make_step(
     replicated = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
     return xla_cpu.jit(
-        functools.partial(_update, graphdef, optimizer),
+        functools.partial(_update, graphdef, optimizer, groups=mesh.devices.size),
         cpu_tuned=cpu_tuned,
         in_shardings=(replicated, data),
         out_shardings=(replicated, replicated),
@@ -237,7 +246,11 @@ RESUMABLE_FIELDS = (
 )
 # Fields added after workdirs were made, with the value that keeps such a run as it was: an
 # older config.json without one is read as holding it.
-ADDED_FIELDS = {"compute_dtype": "float32"}
+ADDED_FIELDS = {
+    "compute_dtype": "float32",
+    "input_pipeline": "host",
+    "device_dataset_bytes": 16 * 2**30,
+}
 
 
 def config_fingerprint(config: ml_collections.ConfigDict) -> dict:
@@ -280,6 +293,28 @@ def check_workdir(workdir: Path, config: ml_collections.ConfigDict, processes: i
             f"{workdir} was trained by {made_by} processes and this run has {processes}: resume "
             f"it with --num-processes {made_by} (each process builds its own rows of a batch), or "
             "use a new --workdir"
+        )
+
+
+def check_pipeline(workdir: Path, pipeline: str, devices: int) -> None:
+    """Refuse to resume a workdir's checkpoints with batches made another way: by the other
+    pipeline, or on the device by another number of devices (each holds a share of the views)."""
+    run = workdir / RUN_FILE
+    if not has_checkpoints(workdir) or not run.is_file():
+        return
+    made = json.loads(run.read_text())
+    before = made.get("input_pipeline", "host")
+    if before != pipeline:
+        raise TrainingError(
+            f"{workdir} was trained with pairs made by the {before} pipeline and this run's "
+            f"would be made by the {pipeline} one: resume it with "
+            f"--config.input_pipeline={before}, or use a new --workdir"
+        )
+    if pipeline == "device" and made.get("devices", devices) != devices:
+        raise TrainingError(
+            f"{workdir} was trained with pairs made on {made['devices']} devices (a share of "
+            f"the views each) and this run has {devices}: resume it on {made['devices']} "
+            "devices, or use a new --workdir"
         )
 
 

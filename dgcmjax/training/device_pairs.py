@@ -1,0 +1,219 @@
+"""Pair batches built inside ``jax.jit`` from a share of views (:mod:`.device_views`).
+
+The host sampler's rules (:mod:`dgcmjax.training.batches`) as array code, one row at a time under
+``vmap``. Row ``r`` of kind ``kind`` (0 positive, 1 negative) of batch ``k`` draws from
+``fold_in(fold_in(fold_in(key(seed), k), kind), r)`` alone, so a batch is a pure function of
+(views, seed, k) and any rows of it are built alone.
+
+- Positive: an object uniform among those with a positive pair, an anchor view uniform among its
+  views that have a partner, the partner uniform among the anchor's partners.
+- Negative: an object and a view uniform; with probability one half a same-object view uniform
+  among those that are not partners (when there is one), else another object's view uniform.
+- The target V_{i;e}: :func:`render.pairs.target_vdnoc`'s arithmetic in float32.
+- Augmentation per image: a half-plane occluder hiding round(U(0, occlusion_max) n) of its n
+  object pixels (those furthest along a random direction), zeroing normals and VD-NOC there
+  (for i: normals and target); Gaussian noise of sigma ``noise_sigma`` on the visible object
+  pixels of the network's inputs (normals, VD-NOC).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+Views = dict[str, Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class PairRecipe:
+    """What a batch holds and how it is augmented (static under jit)."""
+
+    positives: int  # positive pairs of the whole batch
+    negatives: int  # negative pairs of the whole batch
+    crop_size: int  # S, px
+    depth_resolution_m: float  # metres per unit of the stored depth
+    occlusion_max: float = 0.25  # occluded fraction U(0, occlusion_max) of an image's object pixels
+    noise_sigma: float = 0.01  # Gaussian noise on normals and VD-NOC inputs
+    search_steps: int = 16  # binary-search steps over a partner list: 2^steps > longest list
+
+
+def row_key(seed: int | Array, step: int | Array, kind: int, row: Array) -> Array:
+    """The random stream of one row of one batch."""
+    key = jax.random.fold_in(jax.random.key(seed), step)
+    return jax.random.fold_in(jax.random.fold_in(key, kind), row)
+
+
+def _pick(key: Array, count: Array) -> Array:
+    """A uniform integer in ``[0, count)`` (``count >= 1``)."""
+    return jax.random.randint(key, (), 0, jnp.maximum(count, 1))
+
+
+def decode_view(views: Views, v: Array, recipe: PairRecipe) -> dict[str, Array]:
+    """Images of view ``v``: normals, VD-NOC, canonical coordinates (S, S, 3) and the mask."""
+    S = recipe.crop_size
+    q = views["depth_q"][v]
+    mask = q > 0
+    depth = q.astype(jnp.float32) * jnp.float32(recipe.depth_resolution_m)
+    fx, fy, cx, cy = (views["intrinsics"][v, k] for k in range(4))
+    pixel = jnp.arange(S, dtype=jnp.float32) + 0.5  # pixel centres
+    x = ((pixel - cx) / fx)[None, :] * depth
+    y = ((pixel - cy) / fy)[:, None] * depth
+    points = jnp.stack([x, y, depth], axis=-1)
+    m = mask[..., None]
+    flip = jnp.array([1.0, 1.0, -1.0], jnp.float32)
+    vdnoc = (points - views["center"][v]) / views["extent"][v] * flip
+    pose = views["pose"][v]
+    canonical = ((points - pose[:, 3]) @ pose[:, :3]) / views["scale"][v]
+    return {
+        "normals": jnp.where(m, views["normals_q"][v].astype(jnp.float32) / 127.0, 0.0),
+        "vdnoc": jnp.where(m, vdnoc, 0.0),
+        "canonical": jnp.where(m, canonical, 0.0),
+        "mask": mask,
+    }
+
+
+def target(views: Views, i: dict[str, Array], e: Array) -> Array:
+    """V_{i;e} (S, S, 3): i's canonical coordinates through e's pose, scale and normalisation."""
+    pose = views["pose"][e]
+    X_e = (i["canonical"] * views["scale"][e]) @ pose[:, :3].T + pose[:, 3]
+    flip = jnp.array([1.0, 1.0, -1.0], jnp.float32)
+    v = (X_e - views["center"][e]) / views["extent"][e] * flip
+    return jnp.where(i["mask"][..., None], v, 0.0)
+
+
+def occluder(key: Array, mask: Array, max_fraction: float) -> tuple[Array, Array]:
+    """(S, S) bool pixels of ``mask`` a half-plane hides, and the fraction drawn for it."""
+    k_fraction, k_angle = jax.random.split(key)
+    fraction = jax.random.uniform(k_fraction, (), jnp.float32, 0.0, max_fraction)
+    count = jnp.round(fraction * mask.sum()).astype(jnp.int32)
+    angle = jax.random.uniform(k_angle, (), jnp.float32, 0.0, 2 * jnp.pi)
+    S = mask.shape[0]
+    rows, cols = jnp.meshgrid(jnp.arange(S), jnp.arange(S), indexing="ij")
+    along = cols * jnp.cos(angle) + rows * jnp.sin(angle)
+    ranked = jnp.sort(jnp.where(mask, along, -jnp.inf).ravel())[::-1]
+    threshold = ranked[jnp.maximum(count - 1, 0)]
+    return mask & (along >= threshold) & (count > 0), fraction
+
+
+def _noisy(key: Array, image: Array, visible: Array, sigma: float) -> Array:
+    if sigma == 0:
+        return image
+    noise = jax.random.normal(key, image.shape, jnp.float32) * jnp.float32(sigma)
+    return image + noise * visible[..., None]
+
+
+def _augment(key: Array, views: Views, i: int, e: int, positive: bool, recipe: PairRecipe):
+    """Augmented (normals_i, normals_e, vdnoc_e, target or None, visible mask of i)."""
+    a, b = decode_view(views, i, recipe), decode_view(views, e, recipe)
+    t = target(views, a, e) if positive else None
+    keys = jax.random.split(key, 5)
+    ni, ne, ve = a["normals"], b["normals"], b["vdnoc"]
+    mask_i, mask_e = a["mask"], b["mask"]
+    if recipe.occlusion_max > 0:
+        hidden_i, _ = occluder(keys[0], mask_i, recipe.occlusion_max)
+        hidden_e, _ = occluder(keys[1], mask_e, recipe.occlusion_max)
+        ni = jnp.where(hidden_i[..., None], 0.0, ni)
+        if t is not None:
+            t = jnp.where(hidden_i[..., None], 0.0, t)
+        ne = jnp.where(hidden_e[..., None], 0.0, ne)
+        ve = jnp.where(hidden_e[..., None], 0.0, ve)
+        mask_i, mask_e = mask_i & ~hidden_i, mask_e & ~hidden_e
+    sigma = recipe.noise_sigma
+    return (
+        _noisy(keys[2], ni, mask_i, sigma),
+        _noisy(keys[3], ne, mask_e, sigma),
+        _noisy(keys[4], ve, mask_e, sigma),
+        t,
+        mask_i,
+    )
+
+
+def positive_views(key: Array, views: Views) -> tuple[Array, Array]:
+    """(anchor, partner) share view indices of one positive pair."""
+    k_object, k_anchor, k_partner = jax.random.split(key, 3)
+    o = views["anchor_objects"][_pick(k_object, views["num_anchor_objects"])]
+    a = views["anchors"][views["anchor_start"][o] + _pick(k_anchor, views["anchor_count"][o])]
+    start = views["partner_offsets"][a]
+    degree = views["partner_offsets"][a + 1] - start  # partners and the anchor itself
+    r = _pick(k_partner, degree - 1)
+    r = r + (r >= views["self_position"][a])  # step over the anchor itself
+    return a, views["object_start"][o] + views["partners"][start + r]
+
+
+def missing_number(views: Views, a: Array, r: Array, steps: int) -> Array:
+    """The ``r``-th (from 0) local view number absent from view ``a``'s sorted partner list.
+
+    With L the list, ``L[j] - j`` counts the numbers missing below ``L[j]`` and never decreases,
+    so the answer is ``r + #{j : L[j] - j <= r}``, found by binary search.
+    """
+    start = views["partner_offsets"][a]
+    degree = views["partner_offsets"][a + 1] - start
+    lo, hi = jnp.int32(0), degree  # the first j with L[j] - j > r lies in [lo, hi]
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = (lo + hi) // 2
+        below = views["partners"][start + jnp.minimum(mid, degree - 1)] - mid <= r
+        go_right = (mid < hi) & below
+        return jnp.where(go_right, mid + 1, lo), jnp.where(go_right, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, steps, halve, (lo, hi))
+    return r + lo
+
+
+def negative_views(key: Array, views: Views, steps: int) -> tuple[Array, Array]:
+    """(view, other) share view indices of one negative pair."""
+    k_object, k_view, k_same, k_rank, k_other, k_other_view = jax.random.split(key, 6)
+    n = views["num_objects"]
+    o = _pick(k_object, n)
+    a = views["object_start"][o] + _pick(k_view, views["object_count"][o])
+    degree = views["partner_offsets"][a + 1] - views["partner_offsets"][a]
+    strangers = views["object_count"][o] - degree  # same-object views that are not partners
+    same = (jax.random.uniform(k_same) < 0.5) & (strangers > 0)
+    local = missing_number(views, a, _pick(k_rank, strangers), steps)
+    other = (o + 1 + _pick(k_other, n - 1)) % n
+    b_other = views["object_start"][other] + _pick(k_other_view, views["object_count"][other])
+    return a, jnp.where(same, views["object_start"][o] + local, b_other)
+
+
+def build_rows(
+    views: Views,
+    seed: int | Array,
+    step: int | Array,
+    positive_rows: Array,
+    negative_rows: Array,
+    recipe: PairRecipe,
+) -> dict[str, Array]:
+    """The rows ``positive_rows`` and ``negative_rows`` of batch ``step`` (the train step's
+    fields, see :class:`dgcmjax.training.batches.PairBatch`), and the share view indices
+    (i, e) of each row: ``positive_sources`` (P, 2), ``negative_sources`` (N, 2)."""
+
+    def positive(row):
+        key = row_key(seed, step, 0, row)
+        k_pick, k_images = jax.random.split(key)
+        i, e = positive_views(k_pick, views)
+        return (*_augment(k_images, views, i, e, True, recipe), jnp.stack([i, e]))
+
+    def negative(row):
+        key = row_key(seed, step, 1, row)
+        k_pick, k_images = jax.random.split(key)
+        i, e = negative_views(k_pick, views, recipe.search_steps)
+        ni, ne, _, _, _ = _augment(k_images, views, i, e, False, recipe)
+        return ni, ne, jnp.stack([i, e])
+
+    ni, ne, ve, t, mask, pos_sources = jax.vmap(positive)(positive_rows)
+    neg_i, neg_e, neg_sources = jax.vmap(negative)(negative_rows)
+    return {
+        "normals_i": ni,
+        "normals_e": ne,
+        "vdnoc_e": ve,
+        "target": t,
+        "mask_i": mask,
+        "negative_i": neg_i,
+        "negative_e": neg_e,
+        "positive_sources": pos_sources,
+        "negative_sources": neg_sources,
+    }

@@ -1,0 +1,287 @@
+"""Pairs made on the device, held against the host's rules and arithmetic.
+
+Each test checks the device pipeline against something it does not share code with: the host's
+positive rule (render.pairs.is_positive_pair) and float64 target (render.pairs.pair_target) on
+the same views, the occluder's and the noise's stated distributions, the negative mix's
+expectation computed from the partner lists, and a resumed run's trajectory.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from conftest import REPO
+from scipy import stats
+
+from configs.loader import load_config
+from dgcmjax.training import device_pairs, device_pipeline, device_views, train_step
+from dgcmjax.training.loop import ensure_dataset, split_objects, train
+from dgcmjax.training.train_step import TrainingError
+from render.dataset import open_dataset
+from render.pairs import is_positive_pair, pair_target
+
+SMOKE = REPO / "configs" / "train" / "smoke.py"
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+@pytest.fixture(scope="module")
+def smoke_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("device-pipeline-data") / "data"
+    ensure_dataset(load_config(SMOKE, [f"--config.data.dir={root}"]), root.parent)
+    return root
+
+
+def smoke(data, *overrides):
+    return load_config(SMOKE, [f"--config.data.dir={data}", *overrides])
+
+
+def pipeline(data, *overrides):
+    """(dataset, views on this process's devices, jitted (views, step) -> host batch)."""
+    config = smoke(data, *overrides)
+    ds = open_dataset(data)
+    objects, _ = split_objects(ds, config.holdout_per_class)
+    mesh = train_step.device_mesh()
+    views = device_pipeline.put_views(config, ds, objects, mesh)
+    build = device_pipeline.make_pipeline_fn(mesh, views, config.seed)
+    samples = np.asarray(views.arrays["sample_index"]).reshape(-1)
+
+    def batch(step):
+        b = jax.device_get(build(views.arrays, step))
+        b["positive_sources"] = samples[b["positive_sources"]]
+        b["negative_sources"] = samples[b["negative_sources"]]
+        return b
+
+    return ds, views, batch
+
+
+def test_partner_lists_are_the_host_rule(smoke_data):
+    ds = open_dataset(smoke_data)
+    objects = sorted(set(int(ds.meta(i)["object_index"]) for i in range(len(ds))))[:2]
+    share = device_views.decode_share(ds, objects)
+    for slot, _ in enumerate(objects):
+        first, count = int(share.object_start[slot]), int(share.object_count[slot])
+        for a in range(first, first + count):
+            listed = set(share.partners[share.partner_offsets[a] : share.partner_offsets[a + 1]])
+            assert share.partners[share.partner_offsets[a] + share.self_position[a]] == a - first
+            for b in range(first, first + count):
+                host = is_positive_pair(
+                    ds.visibility(int(share.sample_index[a])),
+                    ds.visibility(int(share.sample_index[b])),
+                )
+                assert ((b - first) in listed) == (host or a == b), (a, b)
+
+
+def test_missing_number_is_the_complement_of_the_list():
+    rng = np.random.default_rng(0)
+    lists, offsets = [], [0]
+    for _ in range(40):
+        n = int(rng.integers(1, 30))
+        row = np.sort(rng.choice(30, size=n, replace=False))
+        lists.append(row)
+        offsets.append(offsets[-1] + n)
+    views = {
+        "partners": np.concatenate(lists).astype(np.int32),
+        "partner_offsets": np.asarray(offsets, np.int32),
+    }
+    views = {k: jax.numpy.asarray(v) for k, v in views.items()}
+    for a, row in enumerate(lists):
+        missing = np.setdiff1d(np.arange(30), row)
+        found = [
+            int(device_pairs.missing_number(views, a, r, steps=5)) for r in range(len(missing))
+        ]
+        assert found == list(missing), a
+
+
+def test_pairs_follow_the_host_rule_and_targets_its_arithmetic(smoke_data):
+    ds, _, batch = pipeline(smoke_data, "--config.batch_positive=48", "--config.batch_negative=48")
+    for step in (0, 7):
+        b = batch(step)
+        for row, (i, e) in enumerate(b["positive_sources"]):
+            vi, ve = ds[int(i)], ds[int(e)]
+            assert i != e and is_positive_pair(vi, ve), (step, row)
+            # float32 against float64: the rounding of a few products of metre-scale numbers,
+            # relative eps32 of the largest coordinate, divided by e's smallest VD-NOC extent.
+            host = pair_target(vi, ve)
+            visible = b["mask_i"][row]
+            scale = np.abs(ve["T_cam_obj"][:3, 3]).max() + np.abs(vi["T_cam_obj"][:3, 3]).max()
+            tol = 64 * EPS32 * scale / ve["vdnoc_extent"].min()
+            np.testing.assert_allclose(b["target"][row][visible], host[visible], rtol=0, atol=tol)
+            assert not b["target"][row][~visible].any()
+            assert (visible <= vi["mask"]).all()
+        for i, e in b["negative_sources"]:
+            assert not is_positive_pair(ds[int(i)], ds[int(e)])
+
+
+def test_occluded_fractions_are_uniform_and_the_noise_has_its_sigma(smoke_data):
+    ds, _, batch = pipeline(smoke_data, "--config.batch_positive=256", "--config.batch_negative=8")
+    fractions, residuals = [], []
+    for step in range(8):  # 2,048 images i
+        b = batch(step)
+        for row, (i, _) in enumerate(b["positive_sources"]):
+            clean = ds[int(i)]
+            visible = b["mask_i"][row]
+            fractions.append(1 - visible.sum() / clean["mask"].sum())
+            residuals.append((b["normals_i"][row] - clean["normals"])[visible].ravel())
+            assert not b["normals_i"][row][~visible].any()  # hidden and background stay 0
+    fractions = np.array(fractions)
+    # round(f n) / n differs from f by at most 1 / (2 n); n >= 100 object pixels here, well
+    # under the KS statistic's resolution at 2,048 samples (about 0.04 at p = 0.01).
+    result = stats.kstest(fractions, stats.uniform(loc=0, scale=0.25).cdf)
+    assert result.pvalue > 1e-3, result
+    sigma = np.concatenate(residuals).std()
+    assert abs(sigma / 0.01 - 1) < 0.05, sigma
+
+
+def test_negatives_follow_the_half_and_half_rule(smoke_data):
+    ds, views, batch = pipeline(
+        smoke_data, "--config.batch_positive=8", "--config.batch_negative=512"
+    )
+    same = total = 0
+    for step in range(4):
+        b = batch(step)
+        objects = np.array(
+            [int(ds.meta(int(g))["object_index"]) for g in b["negative_sources"].ravel()]
+        )
+        objects = objects.reshape(-1, 2)
+        same += int((objects[:, 0] == objects[:, 1]).sum())
+        total += len(objects)
+    # Expected: 1/2 x the chance that the drawn view has a same-object view that is not a partner
+    # (an object uniform, then its view uniform), from the partner lists themselves.
+    a = {k: np.asarray(v)[0] for k, v in views.arrays.items()}
+    degree = np.diff(a["partner_offsets"])
+    n_objects = int(a["num_objects"])
+    chance = np.mean(
+        [
+            np.mean(
+                a["object_count"][o]
+                - degree[a["object_start"][o] : a["object_start"][o] + a["object_count"][o]]
+                > 0
+            )
+            for o in range(n_objects)
+        ]
+    )
+    p = 0.5 * chance
+    bound = 4 * np.sqrt(p * (1 - p) / total)
+    assert abs(same / total - p) < bound, (same, total, p)
+
+
+@pytest.mark.slow  # about a minute: three runs, each compiling its step
+def test_a_resumed_device_run_follows_the_uninterrupted_one(smoke_data, tmp_path):
+    def run(workdir, steps, *extra):
+        config = smoke(
+            smoke_data,
+            "--config.input_pipeline=device",
+            f"--config.steps={steps}",
+            "--config.checkpoint_every=4",
+            "--config.log_every=2",
+            "--config.eval_every=1000",
+            *extra,
+        )
+        return train(config, workdir, show_progress=False)
+
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    run(straight, 8)
+    run(resumed, 4)
+    run(resumed, 8)
+    read = lambda w: {  # noqa: E731
+        r["step"]: r["train/loss"]
+        for r in map(json.loads, (w / "metrics.jsonl").read_text().splitlines())
+        if "train/loss" in r
+    }
+    a, b = read(straight), read(resumed)
+    assert sorted(a) == sorted(b) == [2, 4, 6, 8]
+    for step in a:
+        assert a[step] == pytest.approx(b[step], rel=1e-5), step
+    assert json.loads((straight / "run.json").read_text())["input_pipeline"] == "device"
+    with pytest.raises(TrainingError, match="fields differ"):
+        train(smoke(smoke_data, "--config.input_pipeline=host", "--config.steps=12"), resumed)
+    # "auto" may resolve otherwise on another device count: the workdir keeps what it was.
+    with pytest.raises(TrainingError, match="input_pipeline=device"):
+        train_step.check_pipeline(resumed, "host", 1)
+    with pytest.raises(TrainingError, match="on 1 devices"):
+        train_step.check_pipeline(resumed, "device", 2)
+    train_step.check_pipeline(resumed, "device", 1)
+
+
+def test_views_over_the_budget_are_refused_or_left_to_the_host(smoke_data, tmp_path):
+    config = smoke(
+        smoke_data, "--config.input_pipeline=device", "--config.device_dataset_bytes=1000"
+    )
+    ds = open_dataset(smoke_data)
+    objects, _ = split_objects(ds, config.holdout_per_class)
+    with pytest.raises(TrainingError, match="device_dataset_bytes"):
+        device_pipeline.choose(config, ds, objects, 1)
+    config = smoke(smoke_data, "--config.device_dataset_bytes=1000")  # auto
+    assert device_pipeline.choose(config, ds, objects, 1) == "host"
+    assert device_pipeline.choose(smoke(smoke_data), ds, objects, 1) == "device"
+    views = sum(len(v) for v in device_views.views_of_objects(ds, objects).values())
+    assert device_pipeline.estimated_bytes(ds, objects, 1) == views * (5 * 64 * 64 + 104)
+
+
+TWO_DEVICES = r"""
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import collections, json, re, sys
+import jax, numpy as np
+from configs.loader import load_config
+from dgcmjax.training import device_pipeline, train_step
+from dgcmjax.training.batches import PairBatch
+from dgcmjax.training.loop import split_objects
+from render.dataset import open_dataset
+
+def collectives(compiled):
+    ops = re.findall(r"[ =](all-reduce|collective-permute|all-to-all|all-gather|reduce-scatter)"
+                     r"(?:-start)?\(", compiled.as_text())
+    return dict(collections.Counter(ops))
+
+config = load_config(sys.argv[1], ["--config.data.dir=" + sys.argv[2]])
+ds = open_dataset(sys.argv[2])
+objects, _ = split_objects(ds, config.holdout_per_class)
+mesh = train_step.device_mesh()
+graphdef, _, state, optimizer = train_step.build(config)
+state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+S = config.model.crop_size
+layout = PairBatch.layout(config.batch_positive, config.batch_negative, S)
+batch = {n: np.zeros(s, d) for n, s, d in layout if n != "sources"}
+host = train_step.make_step(graphdef, optimizer, mesh)
+host = collectives(host.lower(state, train_step.shard_batch(batch, mesh)).compile())
+views = device_pipeline.put_views(config, ds, objects, mesh)
+step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
+device = collectives(step.lower(state, views.arrays).compile())
+print("COLLECTIVES " + json.dumps({"host": host, "device": device}))
+# Device d's rows come from device d's share of the objects (dealt round-robin).
+built = jax.device_get(device_pipeline.make_pipeline_fn(mesh, views, config.seed)(views.arrays, 3))
+samples = np.asarray(views.arrays["sample_index"]).reshape(-1)
+per_share = views.arrays["sample_index"].shape[1]
+for key, rows in (("positive_sources", config.batch_positive), ("negative_sources", config.batch_negative)):
+    for r, (i, e) in enumerate(built[key]):
+        d = r // (rows // 2)
+        assert i // per_share == d and e // per_share == d, (key, r, i, e)
+        shares = sorted(objects)[d::2]
+        assert int(ds.meta(int(samples[i]))["object_index"]) in shares
+print("ok")
+"""
+
+
+def test_the_step_holds_no_resharding_and_each_device_draws_from_its_share(smoke_data):
+    """On 2 devices the compiled steps (batches from the host, or built on the devices) hold
+    all-reduces alone: no collective-permute or all-to-all moves rows between devices."""
+    result = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICES, str(SMOKE), str(smoke_data)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        cwd=REPO,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    line = next(x for x in result.stdout.splitlines() if x.startswith("COLLECTIVES "))
+    counts = json.loads(line.split(" ", 1)[1])
+    for kind, ops in counts.items():
+        assert ops.get("all-reduce", 0) > 0, (kind, ops)
+        assert set(ops) == {"all-reduce"}, (kind, ops)
+    assert result.stdout.strip().endswith("ok")
