@@ -196,13 +196,33 @@ def require_mask_pixels(count: int) -> None:
         )
 
 
+def depth_dtype_problem(dtype: np.dtype) -> str | None:
+    """Why an array of ``dtype`` is not a depth image (None when it is one: real numbers, float
+    metres or integer millimetres). Booleans (a mask passed as depth), complex numbers, strings,
+    objects and dates are not depths."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "iuf":
+        return None
+    what = {"b": "booleans (is it a mask?)", "c": "complex numbers"}.get(dtype.kind, "")
+    return (
+        f"holds {what or dtype.name + ' values'} ({dtype.name}), not real-valued depth: pass "
+        "float metres or integer (uint16) millimetres"
+    )
+
+
 def as_metres(depth: np.ndarray) -> np.ndarray:
     """Depth in metres (float32) from float metres or integer millimetres (uint16 sensors).
 
     Non-finite values become 0 (no return).
+
+    Raises:
+        PreprocessError: an array that is not real-valued (:func:`depth_dtype_problem`).
     """
     depth = np.asarray(depth)
-    if np.issubdtype(depth.dtype, np.integer):
+    problem = depth_dtype_problem(depth.dtype)
+    if problem is not None:
+        raise PreprocessError(f"depth {problem}")
+    if depth.dtype.kind in "iu":
         metres = depth.astype(np.float32) / np.float32(1000.0)
     else:
         metres = depth.astype(np.float32)
@@ -243,6 +263,53 @@ def check_depth_range(metres: np.ndarray, valid: np.ndarray, integer: bool) -> N
     )
 
 
+def check_intrinsics(K: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    """(3, 3) float64 pinhole matrix of ``K`` ((3, 3) or ``(fx, fy, cx, cy)``, pixels) for an
+    image of ``shape`` (H, W).
+
+    Raises:
+        PreprocessError: K missing, not four or 3x3 finite numbers, fx or fy <= 0, or a
+            principal point outside the image (0 <= cx <= W, 0 <= cy <= H): such a camera puts
+            the object metres to the side of where it is seen.
+    """
+    if K is None:
+        raise PreprocessError("camera intrinsics are missing: pass K (3x3) or (fx, fy, cx, cy)")
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PreprocessError(
+            f"intrinsics must be numbers, a 3x3 matrix or (fx, fy, cx, cy), got {K!r}"
+        ) from None
+    if K.shape == (4,):
+        K = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise PreprocessError(
+            f"intrinsics must be a 3x3 pinhole matrix or (fx, fy, cx, cy) with fx, fy > 0, got "
+            f"{K.tolist()}"
+        )
+    h, w = shape[:2]
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise PreprocessError(
+            f"the principal point ({cx:g}, {cy:g}) px lies outside the {w} x {h} image: cx must "
+            f"be within 0-{w} and cy within 0-{h} (pass this image's intrinsics, in pixels)"
+        )
+    return K
+
+
+def check_distance(point: np.ndarray, what: str) -> None:
+    """PreprocessError unless the camera-frame ``point`` (metres) lies within a depth camera's
+    range of the camera (:data:`MAX_OBJECT_DEPTH_M`): with wrong intrinsics (a tiny focal
+    length, say) an object seen at a plausible depth lands far to the side."""
+    distance = float(np.linalg.norm(point))
+    if not distance <= MAX_OBJECT_DEPTH_M:
+        raise PreprocessError(
+            f"{what} lies {distance:.4g} m from the camera, beyond a depth camera's "
+            f"{MAX_OBJECT_DEPTH_M} m: check the intrinsics (fx, fy, cx, cy in pixels of this "
+            "image) and the depth's units"
+        )
+
+
 def preprocess(
     depth: np.ndarray,
     mask: np.ndarray,
@@ -260,20 +327,16 @@ def preprocess(
         extent_m: crop side in metres at the mask centroid's depth.
 
     Raises:
-        PreprocessError: empty or tiny mask, no valid depth on the mask, shape mismatch, bad K,
-            object depths outside a camera's range (wrong units; :func:`check_depth_range`).
+        PreprocessError: empty or tiny mask, no valid depth on the mask, shape mismatch, bad K
+            (:func:`check_intrinsics`: a principal point outside the image too), depth that is
+            not real-valued, object depths outside a camera's range (wrong units;
+            :func:`check_depth_range`), an object farther than that range from the camera.
     """
-    if K is None:
-        raise PreprocessError("camera intrinsics are missing: pass K (3x3) or (fx, fy, cx, cy)")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape == (4,):
-        K = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise PreprocessError(f"intrinsics must be a 3x3 pinhole matrix with fx, fy > 0, got {K}")
     depth = np.asarray(depth)
     mask = np.asarray(mask)
     if depth.ndim != 2:
         raise PreprocessError(f"depth must be a single-channel (H, W) image, got {depth.shape}")
+    K = check_intrinsics(K, depth.shape)
     if mask.shape != depth.shape:
         raise PreprocessError(
             f"mask shape {mask.shape} does not match depth shape {depth.shape}: "
@@ -289,6 +352,8 @@ def preprocess(
             f"the mask has {int(valid.sum())} pixels with valid depth (need {MIN_MASK_PIXELS}): "
             "depth is all zero or NaN under the mask, or the mask is tiny"
         )
-    check_depth_range(metres, valid, integer=np.issubdtype(depth.dtype, np.integer))
-    window = crop_window(mask_centroid(metres, valid, K), K, extent_m, size)
+    check_depth_range(metres, valid, integer=depth.dtype.kind in "iu")
+    centroid = mask_centroid(metres, valid, K)
+    check_distance(centroid, "the object's centroid")
+    window = crop_window(centroid, K, extent_m, size)
     return finish_crop(window, K, resample_nearest(metres, window), resample_nearest(valid, window))

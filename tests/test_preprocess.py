@@ -134,6 +134,10 @@ def test_preprocess_accepts_uint16_millimetres_and_nan_holes():
         (lambda d, m: (d * 1e6, m), "check its units"),
         (lambda d, m: (d / 100, m), "check its units"),
         (lambda d, m: (np.round(d).astype(np.uint16), m), "integer depth is read as millimetres"),
+        # Not real-valued (issue 30, item 4): the mask passed as depth was read as 1 m.
+        (lambda d, m: (m, m), r"holds booleans \(is it a mask\?\)"),
+        (lambda d, m: (d.astype(np.complex64), m), "holds complex numbers"),
+        (lambda d, m: (d.astype("datetime64[s]").astype("timedelta64[s]"), m), "timedelta64"),
     ],
 )
 def test_bad_input_gets_a_clear_error(change, message):
@@ -160,3 +164,18 @@ def test_missing_intrinsics_is_a_clear_error():
         preprocess(depth, mask, None)
     with pytest.raises(PreprocessError, match="intrinsics"):
         preprocess(depth, mask, np.zeros((3, 3)))
+
+
+def test_a_camera_that_puts_the_object_out_of_range_is_refused():
+    """Issue 30, item 4: a principal point outside the image, or one at its corner with a 10 px
+    focal length (the object then lies ~20 m to the side of a 0.5 m depth), is refused naming
+    the intrinsics; the same image with its own camera is accepted."""
+    depth, mask = full_sphere_image()
+    fx, fy, cx, cy = HSR_HEAD.fx, HSR_HEAD.fy, HSR_HEAD.cx, HSR_HEAD.cy
+    for bad in ((fx, fy, 31530, 23304), (fx, fy, -1, cy), (fx, fy, cx, 481)):
+        with pytest.raises(PreprocessError, match="principal point .* lies outside the 640 x 480"):
+            preprocess(depth, mask, bad)
+    with pytest.raises(PreprocessError, match="m from the camera, beyond a depth camera's"):
+        preprocess(depth, mask, (10, 10, 0, 0))
+    assert preprocess(depth, mask, (fx, fy, 0, 0)).mask.sum() > 100  # a corner: still inside
+    assert preprocess(depth, mask, (fx, fy, 640, 480)).mask.sum() > 100

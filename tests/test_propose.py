@@ -158,6 +158,94 @@ def test_propose_cli_errors_name_the_problem(tmp_path, database, views, capsys):
     assert not (tmp_path / "o.json").exists()
 
 
+GOOD_K = f"{HSR_HEAD.fx},{HSR_HEAD.fy},{HSR_HEAD.cx},{HSR_HEAD.cy}"
+
+
+@pytest.mark.parametrize(
+    ("depth_file", "intrinsics", "extra", "message"),
+    [
+        ("depth.npy", "538.391,538.085,31530,23304", [], "principal point (31530, 23304) px lies"),
+        ("depth.npy", "538.391,538.085,-5,233", [], "cx must be within 0-640 and cy within 0-480"),
+        ("depth.npy", "10,10,0,0", [], "m from the camera, beyond a depth camera's 10.0 m"),
+        ("bool.npy", GOOD_K, [], "holds booleans (is it a mask?)"),
+        ("complex.npy", GOOD_K, [], "holds complex numbers (complex64)"),
+        ("huge.png", GOOD_K, [], "16000 x 16000 pixels, more than the"),
+        ("depth.npy", GOOD_K, ["-k", "-3"], "-k must be at least 1 (experiences), got -3"),
+        ("depth.npy", GOOD_K, ["-k", "0"], "-k must be at least 1"),
+    ],
+)
+def test_impossible_cameras_and_depths_are_refused_in_one_line(
+    tmp_path, database, views, capsys, depth_file, intrinsics, extra, message
+):
+    """Issue 30, items 4 and 5: each of these gave a grasp (or a traceback) and now is one line
+    ``error: ...`` naming the input and what is valid, exit 2, nothing written. A principal point
+    far outside the 640 x 480 image put the best grasp 78 m to the side; a principal point at
+    the image's corner with a 10 px focal length puts the object ~40 m away; a boolean array
+    (the mask passed as depth) was read as 1 m; complex depth only warned; a 16000 x 16000 PNG
+    raised PIL's DecompressionBombError; ``-k -3`` a ValueError, ``-k 0`` was accepted."""
+    v = views[0][2]
+    files = {
+        "depth.npy": lambda path: np.save(path, v.depth),
+        "bool.npy": lambda path: np.save(path, v.mask),
+        "complex.npy": lambda path: np.save(path, v.depth.astype(np.complex64)),
+        "huge.png": lambda path: Image.new("1", (16000, 16000)).save(path),  # 31 kB, 256 Mpx
+    }
+    files[depth_file](tmp_path / depth_file)
+    np.save(tmp_path / "mask.npy", v.mask)
+    out = tmp_path / "o.json"
+    args = ["--model", str(BUNDLED_MODEL), "--db", str(database), "--json", str(out)]
+    args += ["--mask", str(tmp_path / "mask.npy"), "--depth", str(tmp_path / depth_file)]
+    assert propose.main([*args, "--intrinsics", intrinsics, *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_the_refused_view_with_its_own_camera_is_proposed_near_the_camera(
+    tmp_path, database, views
+):
+    """The view the test above refuses, with its own intrinsics: every grasp by the object."""
+    v = views[0][2]
+    np.save(tmp_path / "depth.npy", v.depth)
+    np.save(tmp_path / "mask.npy", v.mask)
+    out = tmp_path / "o.json"
+    args = ["--model", str(BUNDLED_MODEL), "--db", str(database), "--json", str(out)]
+    args += ["--mask", str(tmp_path / "mask.npy"), "--depth", str(tmp_path / "depth.npy")]
+    assert propose.main([*args, "--intrinsics", GOOD_K, "-k", "1"]) == 0
+    grasps = json.loads(out.read_text())["grasps"]
+    assert grasps and all(np.linalg.norm(np.array(g["T_cam_grasp"])[:3, 3]) < 3 for g in grasps)
+
+
+def test_a_transferred_grasp_beyond_the_cameras_range_is_no_proposal(database, views, monkeypatch):
+    """Whatever the transfer returns, a grasp farther from the camera than a depth camera sees
+    (10 m) is a failure ('too-far'), never a proposal: here the transfer is made to put every
+    grasp 50 m away."""
+    import dataclasses
+
+    from dgcmjax.experience import proposer as proposer_module
+
+    transfer = proposer_module.transfer_grasp
+
+    def far_away(*args, **kwargs):
+        out = transfer(*args, **kwargs)
+        if isinstance(out, GraspProposal):
+            T = out.T_cam_grasp.copy()
+            T[:3, 3] += [50.0, 0.0, 0.0]
+            out = dataclasses.replace(out, T_cam_grasp=T)
+        return out
+
+    model = load_model(BUNDLED_MODEL)
+    v = views[0][2]
+    with ExperienceDB.open(database, model_fingerprint(BUNDLED_MODEL)) as db:
+        near = GraspProposer(model, db).propose(v.depth, v.mask, HSR_HEAD.K)
+        monkeypatch.setattr(proposer_module, "transfer_grasp", far_away)
+        far = GraspProposer(model, db).propose(v.depth, v.mask, HSR_HEAD.K)
+    assert near.proposals and near.best is not None
+    assert far.proposals == [] and far.best is None
+    assert [f.reason for f in far.failures].count("too-far") == len(near.proposals)
+
+
 def test_float_millimetres_are_refused_by_propose_and_remember(tmp_path, database, views, capsys):
     """A float depth image in millimetres (the object 1 km away if read as metres) is an error
     naming the units and the fix; nothing is proposed or stored. The same depth in uint16

@@ -346,6 +346,53 @@ def test_the_view_command_turns_bad_input_into_one_message(proposal_run, tmp_pat
         check_address("192.0.2.1", 0)  # TEST-NET-1: never this machine's address
 
 
+CRAFTED = {  # issue 30, item 6: each was a traceback (or a view of a 0-focal-length camera)
+    "intrinsics-short": (("query", "intrinsics"), [1, 2, 3], "four numbers fx, fy, cx, cy"),
+    "intrinsics-text": (("query", "intrinsics"), "abc", "intrinsics must be a list"),
+    "intrinsics-number": (("query", "intrinsics"), 5, "intrinsics must be a list"),
+    "intrinsics-zero": (("query", "intrinsics"), [0, 0, 0, 0], "with fx, fy > 0"),
+    "intrinsics-off-image": (("query", "intrinsics"), [538, 538, 31530, 233], "principal point"),
+    "depth-number": (("query", "depth"), 5, "query.depth must be a file path"),
+    "mask-null": (("query", "mask"), None, "query.mask must be a file path"),
+    "depth-bool": (("query", "depth"), "bool.npy", "holds booleans"),
+    "paths-text": (("paths",), "zzz", "paths must be an object"),
+    "grasps-text": (("grasps",), "zzz", "grasps must be a list"),
+    "experience-id-huge": (("proposals", 0, "experience_id"), 10**30, "must be an experience id"),
+    "experience-id-text": (("failures",), [{"experience_id": "x", "reason": "r"}], "experience id"),
+    "width-huge": (("proposals", 0, "width"), 10**400, "width must be a finite number > 0"),
+    "width-negative": (("grasps", 0, "width"), -0.05, "width must be a finite number > 0"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CRAFTED))
+def test_crafted_grasps_json_fields_are_one_message(
+    proposal_run, tmp_path, capsys, monkeypatch, case
+):
+    """A grasps.json whose fields were edited is refused in one line, exit 2, before a server
+    starts (the intrinsics were parsed outside the block that turns errors into one line)."""
+    from dgcmjax.viewer import server
+
+    def no_server(*args, **kwargs):
+        raise AssertionError(f"the view started a server for the crafted {case}")
+
+    monkeypatch.setattr(server, "start_server", no_server)
+    data = json.loads(proposal_run.read_text())
+    np.save(tmp_path / "bool.npy", np.load(proposal_run.parent / "mask.npy"))
+    where, value, message = CRAFTED[case]
+    if value == "bool.npy":
+        value = str(tmp_path / "bool.npy")
+    node = data
+    for key in where[:-1]:
+        node = node[key]
+    node[where[-1]] = value
+    crafted = tmp_path / "crafted.json"
+    crafted.write_text(json.dumps(data))
+    assert view.main([str(crafted), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert message in err and "Traceback" not in err, err
+
+
 def test_the_dropdown_shows_one_proposal_with_its_experience_or_the_overview(proposal_run):
     from dgcmjax.viewer.server import start_server
 

@@ -117,8 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", required=True, help="where to write the grasps")
     parser.add_argument("--png", default=None, help="a picture of the proposal")
     parser.add_argument("--backend", default="numpy", choices=("numpy", "jax"))
-    parser.add_argument("-k", type=int, default=10, help="experiences retrieved")
+    parser.add_argument("-k", type=int, default=10, help="experiences retrieved (>= 1)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.k < 1:
+        print(f"error: -k must be at least 1 (experiences), got {args.k}", file=sys.stderr)
+        return 2
 
     from dgcmjax.experience.database import ExperienceDB, ExperienceDBError
     from dgcmjax.experience.proposer import GraspProposer

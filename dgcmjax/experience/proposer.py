@@ -30,7 +30,7 @@ from dgcmjax.experience.transfer import (
     fitted_width,
     transfer_grasp,
 )
-from render.preprocess import Crop, preprocess
+from render.preprocess import MAX_OBJECT_DEPTH_M, Crop, preprocess
 
 NEAREST_K = 10  # paper: experiences retrieved per input
 RETRIEVE_ATTEMPTS = 3  # searches a proposal makes while other processes remove what it found
@@ -57,6 +57,12 @@ def refit_widths(
         )
         for c in clusters
     ]
+
+
+def within_range(T_cam_grasp: np.ndarray) -> bool:
+    """Whether a (4, 4) grasp's origin lies within a depth camera's range of the camera
+    (``render.preprocess.MAX_OBJECT_DEPTH_M``); a grasp beyond it cannot be on the object seen."""
+    return bool(np.linalg.norm(T_cam_grasp[:3, 3]) <= MAX_OBJECT_DEPTH_M)
 
 
 class ExperienceStore(Protocol):
@@ -207,6 +213,8 @@ class GraspProposer:
         proposals, failures = [], []
         for e, d, v in zip(experiences, distances, predicted, strict=True):
             out = transfer_grasp(crop.points, crop.mask, v, e, float(d), self.settings)
+            if isinstance(out, GraspProposal) and not within_range(out.T_cam_grasp):
+                out = TransferFailure("too-far", e.id)
             (proposals if isinstance(out, GraspProposal) else failures).append(out)
         tick("transfer")
         clusters = cluster_grasps(

@@ -255,8 +255,9 @@ class GraspProposal:
 
 @dataclass(frozen=True)
 class TransferFailure:
-    """Why an experience gave no grasp (``reason``: 'no-roi', 'too-wide', 'no-surface', or
-    'disagrees': none of its object points lands on the input's surface)."""
+    """Why an experience gave no grasp (``reason``: 'no-roi', 'too-wide', 'no-surface',
+    'disagrees': none of its object points lands on the input's surface, or 'too-far': the
+    transferred grasp lies beyond a depth camera's range, set by the proposer)."""
 
     reason: str
     experience_id: int | None = None

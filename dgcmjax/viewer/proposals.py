@@ -105,6 +105,10 @@ class ProposalView:
         return self.points[self.on_object].mean(axis=0)
 
 
+#: The largest id an experience can have (SQLite's INTEGER PRIMARY KEY is a signed 64-bit int).
+MAX_EXPERIENCE_ID = 2**63 - 1
+
+
 def _pose(value: Any, what: str) -> np.ndarray:
     T = np.asarray(value, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
@@ -112,23 +116,63 @@ def _pose(value: Any, what: str) -> np.ndarray:
     return T
 
 
+def _number(value: Any, what: str, positive: bool = False) -> float:
+    """``value`` as a finite float (a JSON number, not a boolean); > 0 with ``positive``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ViewInputError(f"{what} must be a number, got {str(value)[:40]!r}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = float("inf")
+    if not np.isfinite(x) or (positive and x <= 0):
+        raise ViewInputError(f"{what} must be a finite number{' > 0' if positive else ''}, got {x}")
+    return x
+
+
+def _experience_id(value: Any, what: str) -> int:
+    """``value`` as an experience id: an integer in 0..2**63 - 1 (a database row's id)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_EXPERIENCE_ID:
+        raise ViewInputError(
+            f"{what} must be an experience id, an integer in 0..{MAX_EXPERIENCE_ID}, got "
+            f"{str(value)[:40]!r}"
+        )
+    return value
+
+
+def _path_text(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ViewInputError(f"{what} must be a file path (a non-empty string), got {value!r}")
+    return value
+
+
 def query_points(
     depth_path: str, mask_path: str, intrinsics: Sequence[float], stride: int = 3
 ) -> tuple[np.ndarray, np.ndarray]:
     """(points (N, 3) camera frame, metres; on_object (N,) bool) of a depth image and object
-    mask: every object pixel with a return, and every ``stride``-th other pixel in each axis."""
+    mask: every object pixel with a return, and every ``stride``-th other pixel in each axis.
+
+    Raises:
+        ViewInputError: a missing or unreadable file, a depth that is not real-valued, a mask of
+            another shape, or intrinsics ``(fx, fy, cx, cy)`` that are not four numbers with
+            fx, fy > 0 and the principal point inside the image.
+    """
     from dgcmjax.experience.image_io import InputFileError, read_image
-    from render.preprocess import as_metres
+    from render.preprocess import PreprocessError, as_metres, check_intrinsics
 
     try:
-        depth = as_metres(read_image(depth_path, "depth"))
-        mask = read_image(mask_path, "mask") != 0
-    except InputFileError as error:
-        raise ViewInputError(str(error)) from None
-    if mask.shape != depth.shape:
-        raise ViewInputError(f"mask {mask.shape} does not match depth shape {depth.shape}")
-    fx, fy, cx, cy = (float(x) for x in intrinsics)
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        depth = as_metres(read_image(_path_text(depth_path, "query.depth"), "depth"))
+        mask = read_image(_path_text(mask_path, "query.mask"), "mask") != 0
+        if mask.shape != depth.shape:
+            raise ViewInputError(f"mask {mask.shape} does not match depth shape {depth.shape}")
+        if isinstance(intrinsics, str | bytes) or not isinstance(intrinsics, Sequence):
+            raise PreprocessError(f"intrinsics must be a list fx, fy, cx, cy, got {intrinsics!r}")
+        if len(intrinsics) != 4 or any(isinstance(x, bool | str) for x in intrinsics):
+            raise PreprocessError(
+                f"intrinsics must be four numbers fx, fy, cx, cy, got {intrinsics!r}"
+            )
+        K = check_intrinsics(intrinsics, depth.shape)
+    except (InputFileError, PreprocessError) as error:
+        raise ViewInputError(f"query: {error}") from None
     valid = depth > 0
     sparse = np.zeros_like(valid)
     sparse[::stride, ::stride] = True
@@ -145,9 +189,10 @@ def experience_points(e: Experience) -> tuple[np.ndarray, np.ndarray]:
     return backproject(e.depth_crop, e.K_crop)[on], e.roi[on]
 
 
-def _existing(path: str | None, base: Path) -> Path | None:
-    """``path`` as given if it exists, else relative to ``base``; None when neither exists."""
-    if not path:
+def _existing(path: Any, base: Path) -> Path | None:
+    """``path`` as given if it exists, else relative to ``base``; None when neither exists (or
+    ``path`` is not a string)."""
+    if not path or not isinstance(path, str):
         return None
     for candidate in (Path(path), base / path):
         if candidate.exists():
@@ -183,33 +228,48 @@ def load_proposal_view(path: str | Path, stride: int = 3) -> ProposalView:
         )
     points, on_object = query_points(query["depth"], query["mask"], query["intrinsics"], stride)
     try:
+        for key in ("grasps", "proposals", "failures", "nearest"):
+            if not isinstance(data.get(key, []), list):
+                raise ViewInputError(f"{key} must be a list, got {data[key]!r}")
         grasps = [
             ViewGrasp(
                 _pose(g["T_cam_grasp"], f"grasp {i}"),
-                float(g["width"]),
-                float(g["score"]),
-                tuple(int(k) for k in g["experiences"]),
+                _number(g["width"], f"grasp {i}'s width", positive=True),
+                _number(g["score"], f"grasp {i}'s score"),
+                tuple(_experience_id(k, f"grasp {i}'s experience") for k in g["experiences"]),
             )
             for i, g in enumerate(data["grasps"])
         ]
         proposals = [
             ViewProposal(
                 _pose(p["T_cam_grasp"], f"proposal {i}"),
-                float(p["width"]),
-                float(p["score"]),
-                float(p["descriptor_distance"]),
-                int(p["experience_id"]),
+                _number(p["width"], f"proposal {i}'s width", positive=True),
+                _number(p["score"], f"proposal {i}'s score"),
+                _number(p["descriptor_distance"], f"proposal {i}'s descriptor_distance"),
+                _experience_id(p["experience_id"], f"proposal {i}'s experience_id"),
                 np.asarray(p.get("roi_input_points", []), np.float64).reshape(-1, 3),
             )
             for i, p in enumerate(data["proposals"])
         ]
-        failures = [(int(f["experience_id"]), str(f["reason"])) for f in data.get("failures", [])]
-        distances = {int(n["id"]): float(n["distance"]) for n in data.get("nearest", [])}
-    except (KeyError, TypeError, ValueError) as error:
+        failures = [
+            (_experience_id(f["experience_id"], f"failure {i}'s experience_id"), str(f["reason"]))
+            for i, f in enumerate(data.get("failures", []))
+        ]
+        distances = {
+            _experience_id(n["id"], f"nearest {i}'s id"): _number(
+                n["distance"], f"nearest {i}'s distance"
+            )
+            for i, n in enumerate(data.get("nearest", []))
+        }
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
         if isinstance(error, ViewInputError):
-            raise
+            raise ViewInputError(f"{path}: {error}") from None
         raise ViewInputError(f"{path}: a grasp or proposal is malformed ({error!r})") from None
     paths = data.get("paths", {})
+    if not isinstance(paths, dict):
+        raise ViewInputError(
+            f'{path}: paths must be an object {{"db": DIR, "model": FILE}}, got {paths!r}'
+        )
     base = path.parent
     db_dir = _existing(paths.get("db"), base) or _existing(data.get("db"), base)
     if db_dir is None:
