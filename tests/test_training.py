@@ -98,9 +98,9 @@ def test_the_cpu_tuned_step_computes_what_xla_defaults_compute(smoke_data):
 
 
 def test_bench_reports_the_issue_figures_as_medians_of_alternating_rounds(smoke_data, tmp_path):
-    from dgcmjax.commands import bench_train
+    from dgcmjax.training import throughput
 
-    report = bench_train.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
+    report = throughput.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
     pairs = report["config"]["pairs_per_batch"]
     assert report["devices"] >= 1 and len(report["rounds"]) == 3
     for r in report["rounds"]:

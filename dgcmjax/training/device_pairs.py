@@ -19,9 +19,13 @@ The host sampler's rules (:mod:`dgcmjax.training.batches`) as array code, one ro
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from scipy import special
 
 Array = jax.Array
 Views = dict[str, Array]
@@ -84,24 +88,54 @@ def target(views: Views, i: dict[str, Array], e: Array) -> Array:
     return jnp.where(i["mask"][..., None], v, 0.0)
 
 
-def occluder(key: Array, mask: Array, max_fraction: float) -> tuple[Array, Array]:
-    """(S, S) bool pixels of ``mask`` a half-plane hides, and the fraction drawn for it."""
+def occluder(key: Array, mask: Array, max_fraction: float, steps: int = 32) -> tuple[Array, Array]:
+    """(S, S) bool pixels of ``mask`` a half-plane hides, and the fraction drawn for it.
+
+    The edge is placed by bisection on ``along`` (px) so that the half-plane holds the
+    ``count`` pixels the fraction asks for (the host sorts instead: a sort of S^2 values costs
+    several times as much here); ``steps`` halvings reach float32's resolution, and pixels whose
+    ``along`` ties within it at the edge are hidden together.
+    """
     k_fraction, k_angle = jax.random.split(key)
     fraction = jax.random.uniform(k_fraction, (), jnp.float32, 0.0, max_fraction)
     count = jnp.round(fraction * mask.sum()).astype(jnp.int32)
     angle = jax.random.uniform(k_angle, (), jnp.float32, 0.0, 2 * jnp.pi)
     S = mask.shape[0]
     rows, cols = jnp.meshgrid(jnp.arange(S), jnp.arange(S), indexing="ij")
-    along = cols * jnp.cos(angle) + rows * jnp.sin(angle)
-    ranked = jnp.sort(jnp.where(mask, along, -jnp.inf).ravel())[::-1]
-    threshold = ranked[jnp.maximum(count - 1, 0)]
-    return mask & (along >= threshold) & (count > 0), fraction
+    along = jnp.where(mask, cols * jnp.cos(angle) + rows * jnp.sin(angle), -jnp.inf)
+    reach = jnp.float32(2 * S)  # |along| < sqrt(2) S
+
+    def halve(_, bounds):  # invariant: at least `count` pixels at or above lo, fewer above hi
+        lo, hi = bounds
+        mid = (lo + hi) / 2
+        enough = (along >= mid).sum() >= count
+        return jnp.where(enough, mid, lo), jnp.where(enough, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, steps, halve, (-reach, reach))
+    return (along >= lo) & (count > 0), fraction
+
+
+@functools.cache
+def _gaussian_quantiles(levels: int = 2**16) -> np.ndarray:
+    """Standard normal quantiles at the midpoints of ``levels`` equal-probability bins."""
+    return special.ndtri((np.arange(levels) + 0.5) / levels).astype(np.float32)
+
+
+def gaussian(key: Array, shape: tuple[int, ...]) -> Array:
+    """Standard normal samples by inverse-CDF table: two 16-bit uniforms from each 32-bit word
+    of ``key``'s stream index 2^16 quantiles (the tails beyond 4.3 sigma are cut; variance
+    within 1e-3 of 1). A table lookup costs a fraction of ``jax.random.normal``'s erfinv on a CPU.
+    """
+    n = math.prod(shape)
+    bits = jax.random.bits(key, ((n + 1) // 2,), jnp.uint32)
+    index = jnp.concatenate([bits >> 16, bits & 0xFFFF])[:n]
+    return jnp.asarray(_gaussian_quantiles())[index].reshape(shape)
 
 
 def _noisy(key: Array, image: Array, visible: Array, sigma: float) -> Array:
     if sigma == 0:
         return image
-    noise = jax.random.normal(key, image.shape, jnp.float32) * jnp.float32(sigma)
+    noise = gaussian(key, image.shape) * jnp.float32(sigma)
     return image + noise * visible[..., None]
 
 
