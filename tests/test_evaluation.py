@@ -37,7 +37,7 @@ def test_a_record_log_resumes_only_under_the_settings_it_was_started_with(tmp_pa
     with pytest.raises(ValueError, match="depth_noise True then, False now") as error:
         RecordLog(path, {**noisy, "depth_noise": False})
     assert "pass a fresh --out" in str(error.value) and str(path) in str(error.value)
-    with pytest.raises(ValueError, match="max_candidates None then, 5 now"):
+    with pytest.raises(ValueError, match="max_candidates not recorded then, 5 now"):
         RecordLog(path, {**noisy, "max_candidates": 5})  # a field it did not have
     assert json.loads(settings_path(path).read_text()) == noisy  # a refusal changes nothing
     settings_path(path).unlink()  # a log from before settings were kept resumes unchecked

@@ -207,3 +207,36 @@ def test_a_run_of_some_protocol_objects_repeats_the_protocols_trials():
     jar = run("jar")
     assert jar[0] >= 2 and run("can,jar") == [0, *jar] and run("jar,mug") == [*jar, 1]
     assert trial_seed(config, run("mug")[0], 1) == trial_seed(config, run("can,mug")[1], 1)
+
+
+def test_a_resume_under_another_protocol_is_refused_and_a_subset_repeats_its_seeds(
+    tmp_path, capsys
+):
+    """Issue 30, item 1, its command pair: the smoke protocol (can, mug) with one pose, then
+    ``--config.objects=mug --config.poses_per_object=2`` into the same --out. The second used to
+    run ``mug-005/1`` with seed 1 (the mug first in its protocol) beside ``mug-005/0`` with seed
+    1009 (second in the first one), exit 0. It is refused, naming ``objects``, and the log is
+    unchanged; ``--objects mug`` (a subset of the same protocol) extends it with the protocol's
+    own seed for ``mug-005/1``."""
+    from configs.loader import load_config
+    from robot.experiments.trials import trial_seed
+
+    out = tmp_path / "trials"
+    args = ["trials", "--config", str(SMOKE), "--method", "heightmap", "--out", str(out)]
+    log = out / "trials-heightmap.jsonl"
+    assert evaluate.main([*args, "--config.poses_per_object=1"]) == 0
+    first = log.read_text()
+    seeds = {r["trial_id"]: r["seed"] for r in map(json.loads, first.splitlines())}
+    config = load_config(SMOKE, [])
+    assert seeds == {"can-005/0": trial_seed(config, 0, 0), "mug-005/0": trial_seed(config, 1, 0)}
+    capsys.readouterr()
+    mixed = ["--config.objects=mug", "--config.poses_per_object=2"]
+    assert evaluate.main([*args, *mixed]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert "objects 'can,mug' then, 'mug' now" in err
+    assert log.read_text() == first
+    assert evaluate.main([*args, "--objects", "mug", "--config.poses_per_object=2"]) == 0
+    rows = {r["trial_id"]: r for r in map(json.loads, log.read_text().splitlines())}
+    assert set(rows) == {"can-005/0", "mug-005/0", "mug-005/1"}
+    assert rows["mug-005/1"]["seed"] == trial_seed(config, 1, 1) == seeds["mug-005/0"] + 1

@@ -61,10 +61,9 @@ def _parses(line: str) -> bool:
     return True
 
 
-#: The config fields a trial's outcome depends on, given its id and the prior experience
-#: (:data:`PRIOR_FIELDS`): ``poses_per_object`` only adds trials, and ``--objects`` only picks
-#: them (a trial's seed follows its object's place in the protocol, ``trials.seed_indices``).
-TRIAL_FIELDS = (
+#: The config fields any attempt's outcome depends on, given its id and the prior experience
+#: (:data:`PRIOR_FIELDS`).
+ATTEMPT_FIELDS = (
     "target_instances",
     "library_seed",
     "seed",
@@ -73,9 +72,14 @@ TRIAL_FIELDS = (
     "transfer_object_icp",
     "max_candidates",
 )
-#: The same for an incremental attempt (``incremental_attempts`` only adds attempts).
+#: The same for a trial: a trial's seed follows its object's place in the protocol,
+#: ``config.objects`` (``trials.seed_indices``), so the protocol is kept; ``--objects`` only
+#: picks some of its trials, and ``poses_per_object`` only adds trials.
+TRIAL_FIELDS = ("objects", *ATTEMPT_FIELDS)
+#: The same for an incremental attempt (its seeds follow ``incremental_objects``;
+#: ``incremental_attempts`` only adds attempts).
 INCREMENTAL_FIELDS = (
-    *TRIAL_FIELDS,
+    *ATTEMPT_FIELDS,
     "incremental_objects",
     "incremental_instances",
     "incremental_baseline",
@@ -119,11 +123,11 @@ def keep_settings(where: Path, settings: dict, results: Path, has_results: bool)
     if not where.exists():
         return
     before = json.loads(where.read_text())
-    changed = [
-        f"{name} {before.get(name)!r} then, {settings.get(name)!r} now"
-        for name in sorted(before.keys() | settings.keys())
-        if before.get(name) != settings.get(name)
-    ]
+    changed = []
+    for name in sorted(before.keys() | settings.keys()):
+        if before.get(name) != settings.get(name):
+            then = f"{before[name]!r} then" if name in before else "not recorded then"
+            changed.append(f"{name} {then}, {settings.get(name)!r} now")
     if changed:
         raise ValueError(
             f"{results} was made with other settings ({'; '.join(changed)}): pass a fresh "
