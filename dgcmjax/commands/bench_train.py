@@ -28,6 +28,11 @@ A shared machine's speed drifts within a run, so the tuned steps and the matmul 
 the two at the same moment. The figures are the medians over rounds (``pairs_per_s``,
 ``matmul_gflops``, ``achieved_gflops``, and ``roofline_fraction``, the median of the rounds'
 fractions); ``rounds`` lists every round's own.
+
+``--processes N`` measures instead 1 process x N devices against N processes x 1 device on
+127.0.0.1, the same global batch (:mod:`dgcmjax.training.throughput_processes`):
+``processes_N_over_1`` (the ratio of pairs/s), ``collectives`` (counts by kind in the compiled
+step of the N-process run) and each run's figures.
 """
 
 from __future__ import annotations
@@ -41,7 +46,9 @@ import numpy as np
 
 from configs.loader import config_command_line, load_config
 from dgcmjax.training import allocator
+from dgcmjax.training.loop import ensure_dataset
 from dgcmjax.training.throughput import run
+from dgcmjax.training.throughput_processes import compare
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,12 +65,26 @@ def main(argv: list[str] | None = None) -> int:
         "--loader-workers", type=int, default=2, help="loader processes to compare with one"
     )
     parser.add_argument("--loader-only", action="store_true", help="measure the loader alone")
+    parser.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="instead: 1 process x N devices against N processes x 1 device (127.0.0.1)",
+    )
     args = parser.parse_args(rest)
     config = load_config(args.config, overrides)
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="dgcm-bench-"))
     if args.steps < 1 or args.rounds < 1 or args.loader_workers < 1:
         parser.error("--steps, --rounds and --loader-workers must be at least 1")
-    report = run(config, args.steps, workdir, args.rounds, args.loader_workers, args.loader_only)
+    if args.processes is not None:
+        if args.processes < 2:
+            parser.error("--processes must be at least 2")
+        data = ensure_dataset(config, workdir).root
+        report = compare(str(args.config), data, args.steps, args.processes, overrides)
+    else:
+        report = run(
+            config, args.steps, workdir, args.rounds, args.loader_workers, args.loader_only
+        )
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:

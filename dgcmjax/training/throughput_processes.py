@@ -1,0 +1,152 @@
+"""Several processes against one: the same global batch on 1 process x N devices and on N
+processes x 1 device (loopback, CPU collectives through gloo), timed, and the collectives of the
+compiled step counted.
+
+:func:`compare` starts both runs as subprocesses of :func:`worker` (``python -m
+dgcmjax.training.throughput_processes``) and returns ``processes_N_over_1`` (pairs/s of the
+N-process run over the 1-process run) with each run's figures.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+COLLECTIVE = re.compile(
+    r"[ =](all-reduce|collective-permute|all-to-all|all-gather|reduce-scatter)(?:-start)?\("
+)
+RESULT = "THROUGHPUT "
+
+
+def collectives(hlo_text: str) -> dict[str, int]:
+    """Counts of each collective op in a compiled module's text (async starts counted once)."""
+    return dict(collections.Counter(COLLECTIVE.findall(hlo_text)))
+
+
+def worker(argv: list[str]) -> None:
+    """One process of a run: ``CONFIG DATA STEPS N K PORT [OVERRIDE ...]``; process 0 prints
+    the run's figures after :data:`RESULT`."""
+    config_path, data, steps, n, k, port, *overrides = argv
+    steps, n, k = int(steps), int(n), int(k)
+    from dgcmjax.training import distributed
+
+    processes = distributed.initialize(f"127.0.0.1:{port}", n, k) if n > 1 else None
+    import jax
+
+    from configs.loader import load_config
+    from dgcmjax.training import device_pipeline, train_step
+    from dgcmjax.training.batches import AugmentConfig, PairSampler
+    from dgcmjax.training.loop import SINGLE_PROCESS, split_objects
+    from render.dataset import open_dataset
+
+    processes = processes or SINGLE_PROCESS
+    config = load_config(config_path, [f"--config.data.dir={data}", *overrides])
+    ds = open_dataset(data)
+    objects, _ = split_objects(ds, config.holdout_per_class)
+    mesh = train_step.device_mesh()
+    pipeline = device_pipeline.choose(config, ds, objects, mesh.devices.size)
+    graphdef, _, state, optimizer = train_step.build(config)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    if pipeline == "device":
+        views = device_pipeline.put_views(config, ds, objects, mesh)
+        step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
+        inputs = [views.arrays] * (steps + 1)
+    else:
+        augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
+        sampler = PairSampler(
+            ds, objects, config.batch_positive, config.batch_negative, config.seed, augment
+        )
+        rows = (
+            distributed.local_rows(config.batch_positive, processes),
+            distributed.local_rows(config.batch_negative, processes),
+        )
+        step = train_step.make_step(graphdef, optimizer, mesh)
+        inputs = [
+            train_step.shard_batch(sampler.batch(s, *rows).arrays(), mesh) for s in range(steps + 1)
+        ]
+    counts = collectives(step.lower(state, inputs[0]).compile().as_text())
+    state, metrics = step(state, inputs[0])
+    jax.block_until_ready(metrics)
+    distributed.barrier("timed")
+    t = time.perf_counter()
+    for x in inputs[1:]:
+        state, metrics = step(state, x)
+    jax.block_until_ready(metrics)
+    seconds = (time.perf_counter() - t) / steps
+    if processes.is_main:
+        pairs = config.batch_positive + config.batch_negative
+        report = {
+            "processes": processes.count,
+            "devices": int(mesh.devices.size),
+            "input_pipeline": pipeline,
+            "pairs_per_s": pairs / seconds,
+            "loss": float(distributed.local_value(metrics["loss"])),
+            "collectives": counts,
+        }
+        print(RESULT + json.dumps(report), flush=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(config: str, data: Path, steps: int, n: int, devices_each: int, overrides, timeout_s):
+    env = {
+        **os.environ,
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices_each}",
+        "PYTHONPATH": str(REPO),
+    }
+    port = str(_free_port())
+    command = [sys.executable, "-m", "dgcmjax.training.throughput_processes"]
+    running = [
+        subprocess.Popen(
+            [*command, config, str(data), str(steps), str(n), str(k), port, *overrides],
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for k in range(n)
+    ]
+    outputs = []
+    try:
+        for p in running:
+            outputs.append(p.communicate(timeout=timeout_s)[0])
+    finally:
+        for p in running:
+            p.kill()
+    failed = [k for k, p in enumerate(running) if p.returncode != 0]
+    if failed:
+        tail = outputs[failed[0]].strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"process {failed[0]} of {n} failed: {tail[0]}")
+    line = next(x for x in outputs[0].splitlines() if x.startswith(RESULT))
+    return json.loads(line[len(RESULT) :])
+
+
+def compare(
+    config: str, data: Path, steps: int, processes: int, overrides=(), timeout_s: float = 600
+) -> dict:
+    """1 process x ``processes`` devices, then ``processes`` processes x 1 device."""
+    one = _run(config, data, steps, 1, processes, overrides, timeout_s)
+    many = _run(config, data, steps, processes, 1, overrides, timeout_s)
+    return {
+        f"processes_{processes}_over_1": many["pairs_per_s"] / one["pairs_per_s"],
+        "collectives": many["collectives"],
+        "one_process": one,
+        f"{processes}_processes": many,
+    }
+
+
+if __name__ == "__main__":
+    worker(sys.argv[1:])
