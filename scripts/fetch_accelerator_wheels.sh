@@ -4,9 +4,11 @@
 # network there) lacks for generation and training: MuJoCo (with the GLFW and PyOpenGL modules it
 # imports), trimesh and the three libraries the procedural objects use, ml_collections and
 # tensorboardX. Versions are this project's venv's, each wheel fetched once (--no-deps).
-# open3d is too big to carry: generation and training never import it.
+# open3d is too big to carry: generation and training never import it. Also downloads, into an
+# ignored .gl/, the amd64 Debian packages of the EGL and GL loaders that MuJoCo's off-screen
+# rendering needs there (accelerator_run.sh unpacks them when .gl/ travels; apt-get must work here).
 #
-#   bash scripts/fetch_accelerator_wheels.sh        # then scripts/accelerator_run.sh there
+#   bash scripts/fetch_accelerator_wheels.sh        # then carry .whl and .gl, run accelerator_run.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=.whl
@@ -36,3 +38,15 @@ if [ "$mb" -gt "$max_mb" ]; then
   echo "fetch_accelerator_wheels: $out holds ${mb} MB, more than ${max_mb} MB: remove old wheels" >&2
   exit 1
 fi
+
+# The EGL/GL loaders for MuJoCo's rendering there (the driver itself is on that machine).
+gl=.gl
+if [ -d .git ] && ! grep -qx '/.gl/' .git/info/exclude 2>/dev/null; then
+  echo '/.gl/' >> .git/info/exclude
+fi
+mkdir -p "$gl" /tmp/amd64/partial
+apt_opts=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64)
+apt-get "${apt_opts[@]}" update -qq
+(cd "$gl" && apt-get "${apt_opts[@]}" download -qq libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 \
+  libglx0 libgles2)
+echo "fetch_accelerator_wheels: $(ls "$gl"/*.deb | wc -l) GL packages in $gl"

@@ -4,6 +4,7 @@ run sized from the measured step, export, summary; its model runs on the numpy p
 import json
 import os
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,13 +13,13 @@ from conftest import REPO
 from dgcmjax.network.loading import load_model
 
 
-@pytest.mark.slow  # a minute and a half: every stage of the run
-def test_the_smoke_run_trains_exports_and_summarises(tmp_path):
-    out = tmp_path / "out"
+@pytest.mark.slow  # two minutes: every stage of the run
+def test_the_smoke_run_comes_back_in_at_most_eight_small_files(tmp_path):
+    out, work = tmp_path / "out", tmp_path / "work"
     env = {**os.environ, "DGCMJAX_ALLOCATOR": "system"}
     done = subprocess.run(
-        ["bash", "scripts/accelerator_run.sh", str(out), "--smoke", "--minutes", "0.2"]
-        + ["--workers", "2"],
+        ["bash", "scripts/accelerator_run.sh", str(out), "--smoke", "--minutes", "4"]
+        + ["--workers", "2", "--work", str(work)],
         cwd=REPO,
         env=env,
         capture_output=True,
@@ -26,19 +27,32 @@ def test_the_smoke_run_trains_exports_and_summarises(tmp_path):
         timeout=600,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    files = sorted(p for p in out.rglob("*"))
+    assert all(p.is_file() and p.parent == out for p in files), files
+    assert len(files) <= 8 and all(p.stat().st_size <= 16 * 2**20 for p in files), files
+    names = {p.name for p in files}
+    assert {"summary.json", "bench.json", "metrics.jsonl", "run.log"} <= names
     summary = json.loads((out / "summary.json").read_text())
     bench = json.loads((out / "bench.json").read_text())
-    assert summary["compute_dtype"] == "bfloat16" and summary["devices"] >= 1
-    assert summary["pairs_per_s"] == bench["pairs_per_s"] > 0
-    assert summary["mfu_vs_matmul"] == bench["roofline_fraction"] > 0
-    steps = summary["training_steps"]
-    assert steps >= 2 and summary["heldout"]["step"] == steps
-    assert 0 <= summary["heldout"]["retrieval_accuracy"] <= 1
-    assert np.isfinite(summary["heldout"]["vdnoc_error"])
-    assert summary["loader_workers_speedup"] == (
-        summary["loader_pairs_per_s_workers"] / summary["loader_pairs_per_s"]
+    assert summary["stage"] == "done" and summary["compute_dtype"] == "bfloat16"
+    assert summary["elapsed_s"] <= 4 * 60 - summary["margin_s"] + 30
+    assert summary["pairs_per_s_device_pipeline"] == bench["pairs_per_s_device_pipeline"] > 0
+    assert summary["input_headroom"] == bench["input_headroom"] > 0
+    assert summary["heldout"]["step"] == summary["training_steps"] >= 2
+    assert summary["training_pairs_per_s"] > 0 and summary["training_mfu_vs_matmul"] > 0
+    # The parts join into a model file that the numpy path loads (no JAX).
+    parts = sorted(out.glob("model.part-*.npz"))
+    assert parts and [p.name for p in parts] == summary["model_parts"]
+    joined = tmp_path / "model.npz"
+    join = subprocess.run(
+        [sys.executable, "-m", "dgcmjax.commands.export_model", "--join", *map(str, parts)]
+        + ["--out", str(joined)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
     )
-    model = load_model(out / "model.npz", "numpy")
+    assert join.returncode == 0, join.stderr
+    model = load_model(joined, "numpy")
     S = model.config.crop_size
     descriptor = model.encode(np.zeros((1, S, S, 3), np.float32))
     assert descriptor.dtype == np.float32 and np.isfinite(descriptor).all()

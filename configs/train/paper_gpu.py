@@ -4,7 +4,10 @@ Departures from configs/train/paper.py, all for the accelerator: convolutions an
 bfloat16 (parameters, optimizer state, batch-norm statistics and losses stay float32); a batch
 four times the paper's (100 + 100 pairs, so a step has enough work for the device) with the
 learning rate scaled linearly (1e-4 -> 4e-4, decayed as the paper's but by steps of this batch);
-pairs made by worker processes; held-out evaluation and checkpoints every 500 steps.
+pairs made on the device (the paper's 151k training views at 128 px take 12.4 GB: the budget is
+raised to 40 GiB, half an H100); held-out evaluation and checkpoints every 500 steps.
+
+    bash scripts/accelerator_run.sh OUT        (on the accelerator; or python train.py --config ...)
 """
 
 import ml_collections
@@ -21,7 +24,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.lr = 4e-4  # linear scaling: 4x the paper's batch
     c.lr_decay_steps = paper.STEPS_PER_EPOCH * 5 // 4
     c.steps = paper.STEPS_PER_EPOCH * 35 // 4
-    c.loader_workers = 8
+    c.loader_workers = 8  # the host pipeline's, where it is asked for
+    c.input_pipeline = "device"
+    c.device_dataset_bytes = 40 * 2**30
     c.log_every = 25
     c.eval_every = 500
     c.checkpoint_every = 500

@@ -56,6 +56,14 @@ def matmul_gflops(n: int | None = None, repeats: int = 10, dtype: str = "float32
     return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
 
+def step_flops(lowered: jax.stages.Lowered) -> float:
+    """FLOPs of one step by XLA's cost analysis of the lowered (not yet compiled) module: the
+    same count on every backend, where a compiled module's may miss custom calls (cuDNN)."""
+    cost = lowered.cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    return float(cost["flops"])
+
+
 class TimedStep:
     """The train step of ``config``, compiled with or without :mod:`dgcmjax.network.xla_cpu`'s options,
     with its state, warmed up on ``device_batches[0]``; :meth:`seconds` times the others."""
@@ -66,8 +74,7 @@ class TimedStep:
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         self.state = jax.device_put(state, replicated)
         self.batches = device_batches
-        cost = self.step.lower(self.state, device_batches[0]).compile().cost_analysis()
-        self.flops = float((cost[0] if isinstance(cost, list | tuple) else cost)["flops"])
+        self.flops = step_flops(self.step.lower(self.state, device_batches[0]))
         self.state, metrics = self.step(self.state, device_batches[0])
         jax.block_until_ready(metrics)
 
