@@ -73,6 +73,20 @@ def software_versions() -> dict[str, str]:
     return versions
 
 
+#: The keys of a manifest's object entry (:func:`object_entry`).
+OBJECT_ENTRY_FIELDS = (
+    "object_id", "class_name", "symmetry", "source", "params", "mesh", "arrays",
+    "num_surface_points", "extents_m",
+)  # fmt: skip
+#: Manifest fields :func:`build_manifest` copies out of the config, and the config field each is.
+DERIVED_FROM_CONFIG = {
+    "intrinsics": "camera",
+    "seed": "seed",
+    "crop_size": "crop_size",
+    "depth_resolution_m": "depth_resolution_m",
+}
+
+
 def object_entry(obj: ObjectModel) -> dict:
     return {
         "object_id": obj.object_id,
@@ -162,7 +176,9 @@ def validate_manifest(manifest: object, path: Path) -> None:
     """Refuse a manifest that render.generate could not have written (hand-edited, foreign).
 
     Checks types, counts (samples = objects x poses x scales; every shard non-empty), the
-    intrinsics and every object entry.
+    intrinsics and every object entry, that no field is unknown, and that what generation copies
+    out of the config (:data:`DERIVED_FROM_CONFIG`: intrinsics, seed, crop size, depth
+    resolution) equals the config's own.
 
     Raises:
         DatasetError: naming the file and the field.
@@ -187,6 +203,9 @@ def validate_manifest(manifest: object, path: Path) -> None:
     )  # fmt: skip
     for key in required:
         need(key in m, key, "is missing", None)
+    unknown = sorted(set(m) - set(required))
+    if unknown:
+        need(False, unknown[0], "is not a manifest field", m[unknown[0]])
     need(m["format"] == FORMAT and _int(m["format"]), "format", f"must be {FORMAT}", m["format"])
     need(isinstance(m["config"], dict), "config", "must be an object", m["config"])
     need(_int(m["seed"]), "seed", "must be an integer", m["seed"])
@@ -224,6 +243,9 @@ def validate_manifest(manifest: object, path: Path) -> None:
     for i, entry in enumerate(objects):
         name = f"objects[{i}]"
         need(isinstance(entry, dict), name, "must be an object", entry)
+        unknown = sorted(set(entry) - set(OBJECT_ENTRY_FIELDS))
+        if unknown:
+            need(False, f"{name}.{unknown[0]}", "is not an object field", entry[unknown[0]])
         oid = entry.get("object_id")
         ok = isinstance(oid, str) and re.fullmatch(r"[A-Za-z0-9._-]+", oid) is not None
         need(ok and oid not in seen, f"{name}.object_id", "must be a unique file-safe name", oid)
@@ -269,6 +291,15 @@ def validate_manifest(manifest: object, path: Path) -> None:
     for key in ("poses_per_object", "scales_per_pose"):
         value = config.get(key)
         need(_int(value) and value >= 1, f"config.{key}", "must be an integer >= 1", value)
+    # What build_manifest copies out of the config must still be the config's own.
+    for key, config_key in DERIVED_FROM_CONFIG.items():
+        need(
+            m[key] == config.get(config_key),
+            key,
+            f"must equal config.{config_key} ({config.get(config_key)!r}): the manifest "
+            "disagrees with its own config",
+            m[key],
+        )
     total, shards, per = m["num_samples"], m["num_shards"], m["samples_per_shard"]
     expected = len(objects) * config["poses_per_object"] * config["scales_per_pose"]
     need(

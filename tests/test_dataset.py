@@ -304,6 +304,16 @@ def _set(path, value):
         (_set(["objects", 0, "symmetry"], "spherical"), "objects[0].symmetry"),
         (_set(["format"], 2), "format"),
         (lambda m: m.pop("objects"), "objects"),
+        # Fields that disagree with the manifest's own config, or that it never has (issue 30,
+        # item 11: fx doubled and an unknown key were accepted, and training ran on them).
+        (lambda m: m["intrinsics"].update(fx=2 * m["intrinsics"]["fx"]), "intrinsics"),
+        (_set(["intrinsics", "skew"], 0.0), "intrinsics"),
+        (_set(["crop_size"], 64), "crop_size"),
+        (_set(["seed"], 7), "seed"),
+        (_set(["depth_resolution_m"], 2e-4), "depth_resolution_m"),
+        (_set(["config", "camera", "cx"], 1.0), "intrinsics"),
+        (_set(["comment"], "edited"), "comment"),
+        (_set(["objects", 1, "colour"], "red"), "objects[1].colour"),
     ],
 )
 def test_a_hand_edited_manifest_is_refused_naming_the_field(tmp_path, tiny_dataset, edit, field):

@@ -16,8 +16,14 @@ import json
 import sys
 
 
+def one_line(error: BaseException) -> str:
+    """``error``'s message on one line (a message quoting a file's text can hold newlines)."""
+    return " ".join(str(error).split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Train; 2 with one message on a bad config or a refused workdir."""
+    """Train; 2 with one message on a bad config, a refused workdir or a tampered dataset, 1 when
+    the machine fails the work (a full disk while generating the data)."""
     if argv is None:
         from dgcmjax.training import allocator
 
@@ -27,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     from dgcmjax.training import distributed
     from dgcmjax.training.loop import train
     from dgcmjax.training.train_step import TrainingError
+    from render.manifest import DatasetError, DatasetWriteError
+    from render.shards import ShardError
 
     parser, rest, overrides = config_command_line("python train.py", __doc__, argv)
     parser.add_argument("--workdir", required=True, help="run directory (resumed if it exists)")
@@ -39,8 +47,14 @@ def main(argv: list[str] | None = None) -> int:
         # Before anything asks JAX for its devices: they are every process's once joined.
         processes = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
         summary = train(config, args.workdir, processes=processes)
+    except DatasetWriteError as err:  # the machine failed (a full disk) generating the data
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except (ConfigError, distributed.DistributedError, TrainingError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (DatasetError, ShardError) as err:  # a tampered or foreign dataset: names the fix
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     if processes.is_main:
         print(json.dumps(summary, indent=1))
