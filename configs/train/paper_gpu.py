@@ -7,7 +7,8 @@ learning rate scaled linearly (1e-4 -> 4e-4, decayed as the paper's but by steps
 pairs made on the device (the paper's 151k training views at 128 px take 12.4 GB: the budget is
 raised to 40 GiB, half an H100); held-out evaluation and checkpoints every 500 steps.
 
-    bash scripts/accelerator_run.sh OUT        (on the accelerator; or python train.py --config ...)
+    bash scripts/accelerator_run.sh OUT        (on the accelerator: data, bench, training, export)
+    python train.py --config configs/train/paper_gpu.py --workdir runs/paper_gpu   (training alone)
 """
 
 import ml_collections
@@ -17,17 +18,17 @@ from configs.train import paper
 
 def get_config() -> ml_collections.ConfigDict:
     c = paper.get_config()
-    c.data.dir = ""  # <workdir>/data
-    c.compute_dtype = "bfloat16"
-    c.batch_positive = 100
-    c.batch_negative = 100
-    c.lr = 4e-4  # linear scaling: 4x the paper's batch
-    c.lr_decay_steps = paper.STEPS_PER_EPOCH * 5 // 4
-    c.steps = paper.STEPS_PER_EPOCH * 35 // 4
-    c.loader_workers = 8  # the host pipeline's, where it is asked for
-    c.input_pipeline = "device"
-    c.device_dataset_bytes = 40 * 2**30
-    c.log_every = 25
-    c.eval_every = 500
-    c.checkpoint_every = 500
+    c.data.dir = ""  # a directory; "" = <workdir>/data
+    c.compute_dtype = "bfloat16"  # the dtype of convolutions and matmuls
+    c.batch_positive = 100  # positive pairs a step
+    c.batch_negative = 100  # negative pairs a step
+    c.lr = 4e-4  # Adam's learning rate at step 0; linear scaling: 4x the paper's batch
+    c.lr_decay_steps = paper.STEPS_PER_EPOCH * 5 // 4  # steps: 5 epochs of this batch
+    c.steps = paper.STEPS_PER_EPOCH * 35 // 4  # steps: 35 epochs of this batch
+    c.loader_workers = 8  # worker processes of the host pipeline, where it is asked for
+    c.input_pipeline = "device"  # pairs made inside the jitted step
+    c.device_dataset_bytes = 40 * 2**30  # bytes of views a device may hold: 40 GiB
+    c.log_every = 25  # steps between metrics.jsonl rows
+    c.eval_every = 500  # steps between held-out evaluations
+    c.checkpoint_every = 500  # steps between checkpoints
     return c

@@ -4,7 +4,9 @@
 8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
 Exported with float16 kernels (``dgcmjax.commands.export_model --kernels float16``) it is the
 bundled model. Quarter width (``--config.model.width=0.25``) trains in half the time to slightly
-worse held-out metrics (docs/results.md, docs/performance.md).
+worse held-out metrics.
+
+    python train.py --config configs/train/small.py --workdir runs/small
 """
 
 import ml_collections
@@ -14,22 +16,22 @@ from configs.train import paper
 
 def get_config() -> ml_collections.ConfigDict:
     c = paper.get_config()
-    c.data.config = "configs/data/small.py"
-    c.data.overrides = ()
-    c.data.dir = "data/small"
-    c.model.crop_size = 64
-    c.model.width = 0.5
-    c.model.resnet_blocks = (2, 2)
-    c.model.descriptor_dim = 256
-    c.model.decoder_features = (256, 128, 64, 64, 32)
-    c.batch_positive = 25
-    c.batch_negative = 25
-    c.lr = 1e-3
-    c.steps = 8000
-    c.lr_decay_steps = 6400
-    c.retrieval_views = 256
-    c.eval_batches = 4
-    c.log_every = 25
-    c.eval_every = 500
-    c.checkpoint_every = 250
+    c.data.config = "configs/data/small.py"  # a data config path, relative to the repository
+    c.data.overrides = ()  # --config.<field>=<value> strings for the data config
+    c.data.dir = "data/small"  # a directory, relative to the repository
+    c.model.crop_size = 64  # pixels: the input's side
+    c.model.width = 0.5  # channel multiplier (half the paper's)
+    c.model.resnet_blocks = (2, 2)  # bottlenecks in the two ResNet stages
+    c.model.descriptor_dim = 256  # values in the descriptors f and c
+    c.model.decoder_features = (256, 128, 64, 64, 32)  # channels of each decoder block (x width)
+    c.batch_positive = 25  # positive pairs a step
+    c.batch_negative = 25  # negative pairs a step
+    c.lr = 1e-3  # Adam's learning rate at step 0
+    c.steps = 8000  # steps in all
+    c.lr_decay_steps = 6400  # steps before the learning rate is divided by 10
+    c.retrieval_views = 256  # held-out views in the retrieval-accuracy gallery
+    c.eval_batches = 4  # held-out pair batches an evaluation averages over
+    c.log_every = 25  # steps between metrics.jsonl rows
+    c.eval_every = 500  # steps between held-out evaluations
+    c.checkpoint_every = 250  # steps between checkpoints
     return c
