@@ -45,7 +45,8 @@ def pipeline(data, *overrides):
     ds = open_dataset(data)
     objects, _ = split_objects(ds, config.holdout_per_class)
     mesh = train_step.device_mesh()
-    views = device_pipeline.put_views(config, ds, objects, mesh)
+    plan = device_pipeline.plan_views(config, ds, objects, mesh.devices.size)
+    views = device_pipeline.put_views(config, ds, plan, 0, mesh)
     build = device_pipeline.make_pipeline_fn(mesh, views, config.seed)
     samples = np.asarray(views.arrays["sample_index"]).reshape(-1)
 
@@ -207,19 +208,50 @@ def test_a_resumed_device_run_follows_the_uninterrupted_one(smoke_data, tmp_path
     train_step.check_pipeline(resumed, "device", 1)
 
 
-def test_views_over_the_budget_are_refused_or_left_to_the_host(smoke_data, tmp_path):
-    config = smoke(
-        smoke_data, "--config.input_pipeline=device", "--config.device_dataset_bytes=1000"
-    )
+def test_views_over_the_budget_go_in_windows_or_are_refused(smoke_data, tmp_path):
     ds = open_dataset(smoke_data)
+    config = smoke(smoke_data, "--config.input_pipeline=device")
     objects, _ = split_objects(ds, config.holdout_per_class)
+    whole = device_pipeline.plan_views(config, ds, objects, 1)
+    assert len(whole.windows) == 1 and whole.windows[0][0] == tuple(objects)
+    # Half the whole share's bytes: windows of half the objects each, two resident at a time.
+    budget = whole.bytes_per_device // 2
+    overrides = [f"--config.device_dataset_bytes={budget}", "--config.window_steps=2"]
+    plan = device_pipeline.plan_views(smoke(smoke_data, *overrides), ds, objects, 1)
+    assert len(plan.windows) >= 2 and plan.bytes_per_device <= budget // 2
+    dealt = sorted(k for window in plan.windows for k in window[0])
+    assert dealt == sorted(objects)  # every object in exactly one window
+    W = len(plan.windows)
+    assert [plan.window_of(k) for k in range(4)] == [0, 0, 1, 1]  # window_steps = 2
+    assert plan.window_of(2 * W) == 0 and plan.window_of(2 * W - 1) == W - 1  # and round again
+    # Batches of a window draw from its objects alone, and training crosses windows.
+    config = smoke(smoke_data, "--config.input_pipeline=device", *overrides)
+    mesh = train_step.device_mesh()
+    loader = device_pipeline.WindowLoader(config, ds, plan, mesh)
+    try:
+        for step in (0, 2, 3):
+            views = loader.views(step)
+            build = device_pipeline.make_pipeline_fn(mesh, views, config.seed)
+            b = jax.device_get(build(views.arrays, step))
+            samples = np.asarray(views.arrays["sample_index"]).reshape(-1)
+            sources = np.concatenate([b["positive_sources"], b["negative_sources"]]).ravel()
+            drawn = {int(ds.meta(int(samples[v]))["object_index"]) for v in sources}
+            assert drawn <= set(plan.windows[plan.window_of(step)][0]), step
+    finally:
+        loader.close()
+    steps = ["--config.steps=6", "--config.log_every=2", "--config.eval_every=1000"]
+    last = train(
+        smoke(smoke_data, "--config.input_pipeline=device", *overrides, *steps),
+        tmp_path / "w",
+        show_progress=False,
+    )
+    assert np.isfinite(last["loss"])
+    tiny = smoke(smoke_data, "--config.input_pipeline=device", "--config.device_dataset_bytes=1000")
     with pytest.raises(TrainingError, match="device_dataset_bytes"):
-        device_pipeline.choose(config, ds, objects, 1)
-    config = smoke(smoke_data, "--config.device_dataset_bytes=1000")  # auto
-    assert device_pipeline.choose(config, ds, objects, 1) == "host"
-    assert device_pipeline.choose(smoke(smoke_data), ds, objects, 1) == "device"
-    views = sum(len(v) for v in device_views.views_of_objects(ds, objects).values())
-    assert device_pipeline.estimated_bytes(ds, objects, 1) == views * (5 * 64 * 64 + 104)
+        device_pipeline.choose(tiny, ds, objects, 1)
+    auto = smoke(smoke_data, "--config.device_dataset_bytes=1000")
+    assert device_pipeline.choose(auto, ds, objects, 1) == ("host", None)
+    assert device_pipeline.choose(smoke(smoke_data), ds, objects, 1)[0] == "device"
 
 
 TWO_DEVICES = r"""
@@ -249,7 +281,8 @@ layout = PairBatch.layout(config.batch_positive, config.batch_negative, S)
 batch = {n: np.zeros(s, d) for n, s, d in layout if n != "sources"}
 host = train_step.make_step(graphdef, optimizer, mesh)
 host = collectives(host.lower(state, train_step.shard_batch(batch, mesh)).compile())
-views = device_pipeline.put_views(config, ds, objects, mesh)
+plan = device_pipeline.plan_views(config, ds, objects, mesh.devices.size)
+views = device_pipeline.put_views(config, ds, plan, 0, mesh)
 step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
 device = collectives(step.lower(state, views.arrays).compile())
 print("COLLECTIVES " + json.dumps({"host": host, "device": device}))

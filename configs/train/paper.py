@@ -50,7 +50,10 @@ def get_config() -> ml_collections.ConfigDict:
     c.loader_workers = 0
     # Where pairs are made: "device" (views decoded once onto the devices, batches built inside
     # the jitted step), "host" (numpy, dgcmjax.training.batches, in the loader above), or "auto":
-    # "device" when a device's share of the views fits device_dataset_bytes, else "host".
+    # "device" wherever each device's share holds two objects a window, else "host".
     c.input_pipeline = "auto"
     c.device_dataset_bytes = 16 * 2**30  # bytes of views a device may hold (device pipeline)
+    # Over that budget the views go on the device in windows of objects, the next prefetched;
+    # steps trained on one window before the next (dgcmjax.training.device_pipeline.ViewPlan).
+    c.window_steps = 1000
     return c

@@ -12,16 +12,15 @@ spread over processes: 2 processes x 4 devices build what 1 x 8 builds.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import optax
 from flax import nnx
-from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -32,6 +31,7 @@ from dgcmjax.training.train_step import TrainingError
 from render.dataset import Dataset
 
 PIPELINES = ("auto", "device", "host")
+ADDED_BUDGET = 16 * 2**30  # device_dataset_bytes of a config without the field
 SOURCES = ("positive_sources", "negative_sources")  # (rows, 2) global view numbers of (i, e)
 
 
@@ -48,23 +48,69 @@ class DeviceViews:
         return int(self.arrays["num_objects"].shape[0])
 
 
-def estimated_bytes(ds: Dataset, objects: list[int], shares: int) -> int:
-    """Bytes the largest share's images and numbers take (partners not counted), from the
-    dataset's metadata alone."""
-    by_object = device_views.views_of_objects(ds, objects)
-    per_share = [
-        sum(len(by_object[k]) for k in share)
-        for share in device_views.share_objects(objects, shares)
-    ]
-    return max(per_share) * device_views.view_bytes(ds.size)
+@dataclasses.dataclass(frozen=True)
+class ViewPlan:
+    """Which objects each device holds in each window, and the sizes every window pads to.
+
+    The rule: each device's share of the objects (dealt round-robin, sorted) is dealt again
+    round-robin into W windows, W the fewest for which a window fits half the budget (the next
+    one is prefetched beside it), one window when the whole share fits the budget. Batch k draws
+    from window ``(k // window_steps) % W``, so it stays a pure function of (seed, k).
+    """
+
+    windows: tuple[tuple[tuple[int, ...], ...], ...]  # [window][device] -> object indices
+    sizes: device_views.ShareSizes
+    window_steps: int  # steps trained on one window before the next
+    bytes_per_device: int  # a window's bytes on a device, padding included
+
+    def window_of(self, step: int) -> int:
+        return (step // self.window_steps) % len(self.windows)
 
 
-def choose(config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], shares: int) -> str:
-    """``config.input_pipeline`` resolved: "auto" is "device" when every device's share of the
-    objects holds at least two (a negative needs another object) and fits the budget.
+def padded_bytes(sizes: device_views.ShareSizes, crop_size: int) -> int:
+    """Bytes of one device's window padded to ``sizes`` (images, numbers and partner lists)."""
+    per_view = device_views.view_bytes(crop_size) + 4 * 4  # offsets, self, anchors, sample
+    return sizes.views * per_view + 4 * sizes.partners + 5 * 4 * sizes.objects
+
+
+def plan_views(config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], devices: int):
+    """The :class:`ViewPlan` of ``objects`` over ``devices`` within config.device_dataset_bytes.
 
     Raises:
-        TrainingError: an unknown pipeline, or "device" asked for views over the budget.
+        TrainingError: a share or window would hold fewer than two objects (a negative needs
+            another object), or no window of whole objects fits the budget.
+    """
+    budget = int(config.get("device_dataset_bytes", ADDED_BUDGET))
+    shares = device_views.share_objects(objects, devices)
+    if min(len(s) for s in shares) < 2:
+        raise TrainingError(
+            f"{len(objects)} training objects leave a device's share with fewer than two "
+            f"objects (objects are dealt one share a device, {devices} devices): train on more "
+            "objects or fewer devices, or set config.input_pipeline = 'host'"
+        )
+    for count in range(1, min(len(s) for s in shares) // 2 + 1):
+        windows = [[tuple(s[w::count]) for s in shares] for w in range(count)]
+        sizes = device_views.share_sizes(ds, [s for window in windows for s in window])
+        need = padded_bytes(sizes, ds.size)
+        if need <= (budget if count == 1 else budget // 2):
+            steps = int(config.get("window_steps", 1000))
+            return ViewPlan(tuple(map(tuple, windows)), sizes, steps, need)
+    raise TrainingError(
+        f"the training views do not fit config.device_dataset_bytes = {budget / 2**30:.2f} GiB "
+        "a device even as windows of two objects a device: raise the budget if the devices "
+        "have the memory, spread the run over more devices, or set config.input_pipeline = "
+        "'host'"
+    )
+
+
+def choose(
+    config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], devices: int
+) -> tuple[str, ViewPlan | None]:
+    """``config.input_pipeline`` resolved, with the device pipeline's plan: "auto" is "device"
+    wherever :func:`plan_views` finds one, else "host".
+
+    Raises:
+        TrainingError: an unknown pipeline, or "device" where no plan exists.
     """
     asked = config.get("input_pipeline", "host")
     if asked not in PIPELINES:
@@ -72,22 +118,13 @@ def choose(config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], s
             f"config.input_pipeline = {asked!r} is not one of {', '.join(PIPELINES)}"
         )
     if asked == "host":
-        return "host"
-    too_few = min(len(s) for s in device_views.share_objects(objects, shares)) < 2
-    if too_few and asked == "auto":
-        return "host"  # put_views says why when "device" is asked for
-    budget = int(config.get("device_dataset_bytes", 0))
-    need = estimated_bytes(ds, objects, shares)
-    if need <= budget:
-        return "device"
-    if asked == "device":
-        raise TrainingError(
-            f"the training views take {need / 2**30:.2f} GiB a device, over "
-            f"config.device_dataset_bytes = {budget / 2**30:.2f} GiB: raise the budget if the "
-            "devices have the memory, spread the run over more devices, or set "
-            "config.input_pipeline = 'host'"
-        )
-    return "host"
+        return "host", None
+    try:
+        return "device", plan_views(config, ds, objects, devices)
+    except TrainingError:
+        if asked == "device":
+            raise
+        return "host", None
 
 
 def recipe_of(config: ml_collections.ConfigDict, ds: Dataset, longest_list: int) -> PairRecipe:
@@ -103,38 +140,57 @@ def recipe_of(config: ml_collections.ConfigDict, ds: Dataset, longest_list: int)
 
 
 def put_views(
-    config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], mesh: jax.sharding.Mesh
+    config: ml_collections.ConfigDict,
+    ds: Dataset,
+    plan: ViewPlan,
+    window: int,
+    mesh: jax.sharding.Mesh,
 ) -> DeviceViews:
-    """Decode this process's shares of ``objects`` and put them on its devices of ``mesh``."""
+    """Decode this process's shares of window ``window`` and put them on its devices."""
     devices = list(mesh.devices.flat)
-    shares = device_views.share_objects(objects, len(devices))
-    small = [k for k, s in enumerate(shares) if len(s) < 2]
-    if small:
-        raise TrainingError(
-            f"{len(objects)} training objects leave device {small[0]}'s share with fewer than "
-            f"two objects (objects are dealt one share a device, {len(devices)} devices): train "
-            "on more objects or fewer devices, or set config.input_pipeline = 'host'"
-        )
+    shares = plan.windows[window]
     mine = [k for k, d in enumerate(devices) if d.process_index == jax.process_index()]
     local = [device_views.decode_share(ds, shares[k]) for k in mine]
-    stacked = device_views.padded(local)
-    # Every process pads to the largest share of all, and the partner search to the longest list.
-    sizes = np.array([v.shape[1] if v.ndim > 1 else 0 for _, v in sorted(stacked.items())])
-    lists = max(int(np.diff(s.partner_offsets).max(initial=1)) for s in local)
-    both = np.concatenate([sizes, [lists]])
-    if jax.process_count() > 1:
-        both = np.asarray(multihost_utils.process_allgather(both)).reshape(-1, len(both)).max(0)
-    sizes, lists = both[:-1], int(both[-1])
+    stacked = device_views.padded(local, plan.sizes)
     sharding = NamedSharding(mesh, P("data"))
-    arrays = {}
-    for (name, value), size in zip(sorted(stacked.items()), sizes, strict=True):
-        if value.ndim > 1 and value.shape[1] < size:
-            pad = [(0, 0), (0, int(size) - value.shape[1])] + [(0, 0)] * (value.ndim - 2)
-            value = np.pad(value, pad)
-        shape = (len(devices), *value.shape[1:])
-        arrays[name] = jax.make_array_from_process_local_data(sharding, value, shape)
-    per_device = sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in arrays.values())
-    return DeviceViews(arrays, recipe_of(config, ds, lists), per_device)
+    arrays = {
+        name: jax.make_array_from_process_local_data(
+            sharding, value, (len(devices), *value.shape[1:])
+        )
+        for name, value in stacked.items()
+    }
+    recipe = recipe_of(config, ds, plan.sizes.longest_list)
+    return DeviceViews(arrays, recipe, plan.bytes_per_device)
+
+
+class WindowLoader:
+    """The window a step draws from, the next one decoded and put on the devices meanwhile."""
+
+    def __init__(self, config, ds: Dataset, plan: ViewPlan, mesh: jax.sharding.Mesh) -> None:
+        self._load = functools.partial(put_views, config, ds, plan, mesh=mesh)
+        self.plan = plan
+        self._pool = (
+            concurrent.futures.ThreadPoolExecutor(1, "views") if len(plan.windows) > 1 else None
+        )
+        self._current: tuple[int, DeviceViews] | None = None
+        self._next: tuple[int, concurrent.futures.Future] | None = None
+
+    def views(self, step: int) -> DeviceViews:
+        """The views of ``step``'s window (blocking only when its prefetch is not done)."""
+        w = self.plan.window_of(step)
+        if self._current is None or self._current[0] != w:
+            if self._next is not None and self._next[0] == w:
+                self._current = (w, self._next[1].result())
+            else:
+                self._current = (w, self._load(window=w))
+            if self._pool is not None:
+                after = (w + 1) % len(self.plan.windows)
+                self._next = (after, self._pool.submit(self._load, window=after))
+        return self._current[1]
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _local_rows(views: dict[str, jax.Array], seed, step, recipe: PairRecipe, shares: int):

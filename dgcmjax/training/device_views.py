@@ -171,24 +171,50 @@ def share_objects(objects: Sequence[int], shares: int) -> list[list[int]]:
     return [ordered[s::shares] for s in range(shares)]
 
 
-def padded(shares: Sequence[ViewShare]) -> dict[str, np.ndarray]:
-    """The shares' arrays stacked on a leading share axis, each padded to the largest share.
+@dataclasses.dataclass(frozen=True)
+class ShareSizes:
+    """Array lengths every share of a run is padded to, bounds from the dataset's metadata alone
+    (so that every window, device and process agrees without exchanging anything)."""
+
+    views: int  # V: the most views of any share
+    objects: int  # O: the most objects of any share
+    partners: int  # E: a bound on the partner entries, sum of each object's views squared
+    longest_list: int  # the most views of any one object (a partner list's bound)
+
+
+def share_sizes(ds: Dataset, shares: Sequence[Sequence[int]]) -> ShareSizes:
+    """The padded sizes that hold every share of ``shares`` (lists of dataset object indices)."""
+    by_object = views_of_objects(ds, sorted({int(k) for s in shares for k in s}))
+    counts = [[len(by_object[int(k)]) for k in s] for s in shares]
+    return ShareSizes(
+        views=max(sum(c) for c in counts),
+        objects=max(len(c) for c in counts),
+        partners=max(sum(n * n for n in c) for c in counts),
+        longest_list=max(max(c) for c in counts),
+    )
+
+
+def padded(shares: Sequence[ViewShare], sizes: ShareSizes) -> dict[str, np.ndarray]:
+    """The shares' arrays stacked on a leading share axis, each padded to ``sizes``.
 
     Padding is never drawn: counts bound every pick (``num_objects``, ``num_anchor_objects``).
     Objects without anchors are moved behind those with, so that a positive's object is a
     uniform pick among the first ``num_anchor_objects`` entries of ``anchor_objects``.
     """
-    fields = [f.name for f in dataclasses.fields(ViewShare) if f.name not in ("objects",)]
+    length = {"partners": sizes.partners, "partner_offsets": sizes.views + 1}
+    length |= {k: sizes.objects for k in ("object_start", "object_count")}
+    length |= {k: sizes.objects for k in ("anchor_start", "anchor_count")}
+    fields = [f.name for f in dataclasses.fields(ViewShare) if f.name != "objects"]
     out: dict[str, np.ndarray] = {}
     for name in fields:
         arrays = [getattr(s, name) for s in shares]
-        size = max(1, max(len(a) for a in arrays))
+        size = length.get(name, sizes.views)
         stacked = np.zeros((len(arrays), size, *arrays[0].shape[1:]), arrays[0].dtype)
         for k, a in enumerate(arrays):
             stacked[k, : len(a)] = a
         out[name] = stacked
     out["num_objects"] = np.array([len(s.objects) for s in shares], np.int32)
-    anchor_objects = np.zeros((len(shares), out["object_count"].shape[1]), np.int32)
+    anchor_objects = np.zeros((len(shares), sizes.objects), np.int32)
     for k, s in enumerate(shares):
         with_anchors = np.flatnonzero(s.anchor_count > 0)
         anchor_objects[k, : len(with_anchors)] = with_anchors

@@ -142,16 +142,16 @@ def train(
         ds = ensure_dataset(config, workdir)
     train_objects, held_objects = split_objects(ds, config.holdout_per_class)
     augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
-    pipeline = device_pipeline.choose(config, ds, train_objects, mesh.devices.size)
+    pipeline, plan = device_pipeline.choose(config, ds, train_objects, mesh.devices.size)
     train_step.check_pipeline(workdir, pipeline, mesh.devices.size)
     graphdef, eval_graphdef, state, optimizer = train_step.build(config)
+    windows = None
     if pipeline == "device":
-        views = device_pipeline.put_views(config, ds, train_objects, mesh)
-        device_step = device_pipeline.make_device_step(
-            graphdef, optimizer, mesh, views, config.seed
-        )
+        windows = device_pipeline.WindowLoader(config, ds, plan, mesh)
+        count = len(plan.windows)
         say(
-            f"pairs made on the device: {views.bytes_per_device / 2**20:.1f} MiB of views a device",
+            f"pairs made on the device: {plan.bytes_per_device / 2**20:.1f} MiB of views a "
+            "device" + (f", {count} windows of {plan.window_steps} steps" if count > 1 else ""),
             flush=True,
         )
     else:
@@ -229,6 +229,10 @@ def train(
             run["devices"] = int(mesh.devices.size)
         replace_atomic(workdir / train_step.RUN_FILE, json.dumps(run).encode())
     if pipeline == "device":
+        views = windows.views(start)
+        device_step = device_pipeline.make_device_step(
+            graphdef, optimizer, mesh, views, config.seed
+        )
         steps = ((k, None) for k in range(start, config.steps))
     else:
         steps = batches(sampler, start, config.loader_workers, *rows)
@@ -237,7 +241,7 @@ def train(
             if step >= config.steps:
                 break
             if batch is None:
-                state, metrics = device_step(state, views.arrays)
+                state, metrics = device_step(state, windows.views(step).arrays)
             else:
                 state, metrics = host_step(state, train_step.shard_batch(batch.arrays(), mesh))
             done = step + 1
@@ -266,6 +270,8 @@ def train(
                 manager.save(done, args=ocp.args.StandardSave(state))
             bar.update(1)
     finally:
+        if windows is not None:
+            windows.close()
         bar.close()
         manager.wait_until_finished()
         manager.close()

@@ -92,7 +92,8 @@ class TimedDeviceStep:
     :meth:`seconds` times ``steps`` steps of it, and :meth:`pipeline_seconds` the batches alone."""
 
     def __init__(self, config, mesh: jax.sharding.Mesh, ds, objects: list[int], steps: int):
-        self.views = device_pipeline.put_views(config, ds, objects, mesh)
+        plan = device_pipeline.plan_views(config, ds, objects, mesh.devices.size)
+        self.views = device_pipeline.put_views(config, ds, plan, 0, mesh)
         graphdef, _, state, optimizer = train_step.build(config)
         self.step = device_pipeline.make_device_step(
             graphdef, optimizer, mesh, self.views, config.seed

@@ -52,11 +52,11 @@ def worker(argv: list[str]) -> None:
     ds = open_dataset(data)
     objects, _ = split_objects(ds, config.holdout_per_class)
     mesh = train_step.device_mesh()
-    pipeline = device_pipeline.choose(config, ds, objects, mesh.devices.size)
+    pipeline, plan = device_pipeline.choose(config, ds, objects, mesh.devices.size)
     graphdef, _, state, optimizer = train_step.build(config)
     state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     if pipeline == "device":
-        views = device_pipeline.put_views(config, ds, objects, mesh)
+        views = device_pipeline.put_views(config, ds, plan, 0, mesh)
         step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
         inputs = [views.arrays] * (steps + 1)
     else:

@@ -250,6 +250,7 @@ ADDED_FIELDS = {
     "compute_dtype": "float32",
     "input_pipeline": "host",
     "device_dataset_bytes": 16 * 2**30,
+    "window_steps": 1000,
 }
 
 
