@@ -91,18 +91,24 @@ class Run:
             replace_atomic(log, data)
 
 
-def training_figures(run: Path, flops_per_pair: float, peak_tflops, matmul_gflops) -> dict:
-    """The training run's own rate and MFU, from its metrics.jsonl (the first log line, which
-    holds the compilation, left out), and its last held-out evaluation."""
+def training_figures(run: Path, bench: dict) -> dict:
+    """The training run's own rate and MFU (all FLOPs, and without the structural zeros), from
+    its metrics.jsonl (the first log line, which holds the compilation, left out), and its last
+    held-out evaluation."""
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     rates = [r["train/pairs_per_s"] for r in rows if "train/pairs_per_s" in r][1:]
     held = [r for r in rows if "heldout/retrieval_accuracy" in r]
     rate = sorted(rates)[len(rates) // 2] if rates else None
     figures = {"training_pairs_per_s": rate}
-    if rate:
-        achieved = rate * flops_per_pair
-        figures["training_mfu_vs_matmul"] = achieved / (matmul_gflops * 1e9)
-        figures["training_mfu_vs_peak"] = achieved / (peak_tflops * 1e12) if peak_tflops else None
+    peak = bench["peak_bf16_tflops"]
+    for suffix, gflop in (
+        ("", bench["gflop_per_pair"]),
+        ("_useful", bench["gflop_per_pair_useful"]),
+    ):
+        if rate:
+            achieved = rate * gflop * 1e9
+            figures[f"training_mfu{suffix}_vs_matmul"] = achieved / (bench["matmul_gflops"] * 1e9)
+            figures[f"training_mfu{suffix}_vs_peak"] = achieved / (peak * 1e12) if peak else None
     if held:
         figures["heldout"] = {
             "step": held[-1]["step"],
@@ -180,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         compute_dtype=bench["compute_dtype"],
         pairs_per_batch=pairs,
         gflop_per_pair=bench["gflop_per_pair"],
+        gflop_per_pair_useful=bench["gflop_per_pair_useful"],
         pairs_per_s_staged=bench["pairs_per_s"],
         pairs_per_s_device_pipeline=bench["pairs_per_s_device_pipeline"],
         device_pipeline_pairs_per_s=bench["device_pipeline_pairs_per_s"],
@@ -189,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         peak_bf16_tflops=bench["peak_bf16_tflops"],
         mfu_vs_matmul=bench["roofline_fraction"],
         mfu_vs_peak=bench["mfu_vs_peak"],
+        mfu_useful_vs_matmul=bench["mfu_useful_vs_matmul"],
+        mfu_useful_vs_peak=bench["mfu_useful_vs_peak"],
         training_steps=steps,
         training_seconds_planned=round(steps * step_s, 1),
         epochs_trained=epochs,
@@ -198,11 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     schedule += [f"--config.checkpoint_every={steps}", f"--config.log_every={max(1, steps // 20)}"]
     run.stage("train", [python, "train.py", *train, *schedule, "--workdir", str(work / "run")], env)
     shutil.copyfile(work / "run" / "metrics.jsonl", out / "metrics.jsonl")
-    flops = bench["gflop_per_pair"] * 1e9
-    run.save(
-        stage="export",
-        **training_figures(work / "run", flops, bench["peak_bf16_tflops"], bench["matmul_gflops"]),
-    )
+    run.save(stage="export", **training_figures(work / "run", bench))
     for old in out.glob("model.part-*.npz"):
         old.unlink()
     run.stage(

@@ -64,6 +64,30 @@ def step_flops(lowered: jax.stages.Lowered) -> float:
     return float(cost["flops"])
 
 
+def structural_zero_flops(config) -> float:
+    """FLOPs of a training step spent on the zero taps of the decoder's sub-pixel transposed
+    convolutions (:class:`dgcmjax.network.conv.SubpixelConvTranspose`): each is a stride-1
+    convolution of D x D taps for each of the s^2 output phases, of which k^2 of (s D)^2 are
+    the transposed kernel's; forward and the two gradient convolutions count alike (3x)."""
+    from flax import nnx
+
+    from dgcmjax.network.conv import subpixel_taps
+    from dgcmjax.network.flax_model import DGCMNet
+
+    cfg = train_step.model_config(config)
+    model = nnx.eval_shape(lambda: DGCMNet(cfg, rngs=nnx.Rngs(0)))
+    side = cfg.crop_size // 32  # the decoder's first input, px
+    zero = 0.0
+    for level, up in enumerate(model.decoder.ups):
+        k, _, cin, cout = up.kernel.shape
+        s = up.stride
+        D = subpixel_taps(k, s)[0].shape[1]
+        h = side * 2**level
+        dense = 2.0 * config.batch_positive * h * h * cin * s * s * cout * D * D
+        zero += 3 * dense * (1 - k * k / (s * D) ** 2)
+    return zero
+
+
 class TimedStep:
     """The train step of ``config``, compiled with or without :mod:`dgcmjax.network.xla_cpu`'s options,
     with its state, warmed up on ``device_batches[0]``; :meth:`seconds` times the others."""
@@ -215,6 +239,8 @@ def run(
         )
     median = {key: float(np.median([r[key] for r in timed])) for key in timed[0]}
     device_peak = peak_bf16_tflops(jax.devices()[0].device_kind)
+    zeros = structural_zero_flops(config)
+    useful = (tuned.flops - zeros) / tuned.flops
     return {
         **header,
         "pairs_per_s": median["pairs_per_s"],
@@ -223,6 +249,7 @@ def run(
         "step_seconds": pairs / median["pairs_per_s"],
         "step_flops": tuned.flops,
         "gflop_per_pair": tuned.flops / pairs / 1e9,
+        "gflop_per_pair_useful": (tuned.flops - zeros) / pairs / 1e9,
         "achieved_gflops": median["achieved_gflops"],
         "matmul_gflops": median["matmul_gflops"],
         "roofline_fraction": median["roofline_fraction"],
@@ -241,6 +268,12 @@ def run(
             median["device_pipeline_pairs_per_s"] / loader["loader_pairs_per_s"]
         ),
         "device_view_bytes_per_device": fed.views.bytes_per_device,
+        "mfu_useful_vs_matmul": median["roofline_fraction"] * useful,
+        "mfu_useful_vs_peak": (
+            median["achieved_gflops"] * useful / 1e3 / (device_peak * len(jax.devices()))
+            if device_peak
+            else None
+        ),
         "rounds": timed,
         **loader,
         "loader_vs_step": loader["loader_pairs_per_s_workers"] / median["pairs_per_s"],
