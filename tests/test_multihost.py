@@ -35,7 +35,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def train_command(workdir, data, steps: int) -> list[str]:
+def train_command(workdir, data, steps: int, extra: tuple[str, ...] = ()) -> list[str]:
     return [
         sys.executable,
         str(REPO / "train.py"),
@@ -49,6 +49,7 @@ def train_command(workdir, data, steps: int) -> list[str]:
         "--config.checkpoint_every=2",
         "--config.eval_every=1000",
         "--config.holdout_per_class=0",  # no held-out evaluation: its compilation is not tested here
+        *extra,
     ]
 
 
@@ -61,9 +62,11 @@ def environment(devices: int) -> dict[str, str]:
     }
 
 
-def run_processes(workdir, data, steps: int, processes: int, devices_each: int) -> list[str]:
-    """Run ``train.py`` as ``processes`` processes; returns each one's output."""
-    command = train_command(workdir, data, steps)
+def run_processes(
+    workdir, data, steps: int, processes: int, devices_each: int, extra: tuple[str, ...] = ()
+) -> list[str]:
+    """Run ``train.py`` as ``processes`` processes (``extra`` flags); returns their outputs."""
+    command = train_command(workdir, data, steps, extra)
     port = free_port()
     running = [
         subprocess.Popen(
