@@ -294,6 +294,17 @@ state = jax.device_put(state, replicated)
 for b in batches:
     state, metrics = sharded(state, train_step.shard_batch(b, mesh))
 assert np.isfinite(float(metrics["loss"]))
+# Every leaf of the state (parameters, batch statistics, Adam moments, step) holds the same
+# bits on all 8 devices: out_specs P() only claims replication, a reduction left out (of the
+# gradients, of the batch statistics) leaves each device its own shard's values.
+leaves = jax.tree_util.tree_leaves_with_path(state)
+assert leaves
+for path, leaf in leaves:
+    shards = [np.asarray(s.data) for s in leaf.addressable_shards]
+    assert len(shards) == 8, (jax.tree_util.keystr(path), len(shards))
+    for k, other in enumerate(shards[1:], 1):
+        assert np.array_equal(shards[0], other), ("replicas differ", jax.tree_util.keystr(path), k)
+print("sharded_replicas_equal", len(leaves))
 try:
     train_step.shard_batch({"x": np.zeros((6, 2))}, mesh)
 except train_step.TrainingError as err:
@@ -325,7 +336,7 @@ def test_one_and_eight_devices_compute_the_same_gradients(smoke_data):
         timeout=600,
     )
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "ok" in result.stdout
+    assert "ok" in result.stdout and "sharded_replicas_equal" in result.stdout
 
 
 UNEVEN_SCRIPT = r"""
