@@ -227,7 +227,16 @@ def test_another_config_in_a_workdir_is_refused(smoke_data, tmp_path):
 
 
 def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(smoke_data, tmp_path):
-    with pytest.raises(TrainingError, match="diverged"):
+    """At a learning rate of 1e12 the loss goes non-finite within a few steps. With a checkpoint
+    and a log line every step, the rule keeps the last finite checkpoint: the newest one is the
+    step before the first non-finite loss (none is written at or after it), every loss logged
+    up to it is finite, its parameters are finite, and the message names that step."""
+    import re
+
+    import jax
+    import orbax.checkpoint as ocp
+
+    with pytest.raises(TrainingError, match="diverged") as raised:
         train(
             smoke(
                 smoke_data,
@@ -239,8 +248,19 @@ def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(smoke_da
             tmp_path,
             show_progress=False,
         )
+    message = str(raised.value)
+    diverged = int(re.search(r"the loss became \S+ at step (\d+)", message).group(1))
     steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
     assert steps, "the last good checkpoint is kept"
+    assert steps[-1] == diverged - 1, (steps, diverged)
+    assert f"the last good checkpoint (step {diverged - 1}) is kept" in message
+    logged = read_metrics(tmp_path)
+    assert sorted(logged) == list(range(1, diverged))
+    assert all(np.isfinite(row["train/loss"]) for row in logged.values())
+    with ocp.CheckpointManager(tmp_path / "checkpoints") as manager:
+        restored = manager.restore(steps[-1])
+    params = [np.asarray(x) for x in jax.tree.leaves(restored["params"])]
+    assert params and all(np.isfinite(x).all() for x in params)
 
 
 DEVICES_SCRIPT = r"""
