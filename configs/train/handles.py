@@ -1,8 +1,8 @@
-"""A DGCM-Net at the paper's 128 px crop that trains on a 2-core CPU in about 100 minutes.
+"""A DGCM-Net at the paper's 128 px crop that trains on a 2-core CPU in about 105 minutes.
 
 Made for semantic (handle) grasps, which the 64 px model does not resolve: 128 px crops at quarter
 width, ResNet stages of 2 + 2 bottlenecks, 25 + 25 pairs, 6,000 steps of Adam 1e-3 divided by 10
-for the last fifth (about 53 pairs/s here). Data: configs/data/small.py rendered at 128 px.
+for the last fifth (0.95 steps/s here). Data: configs/data/small.py rendered at 128 px.
 Exported with float16 kernels it is dgcmjax/models/handles128.npz.
 
     python train.py --config configs/train/handles.py --workdir runs/handles

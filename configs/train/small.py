@@ -1,4 +1,4 @@
-"""A DGCM-Net that trains to useful quality on a 2-core CPU in about 75 minutes.
+"""A DGCM-Net that trains to useful quality on a 2-core CPU in about 65 minutes.
 
 64 px crops, half width, ResNet stages of 2 + 2 bottlenecks; the paper's batch of 25 + 25 pairs,
 8,000 steps of Adam 1e-3 divided by 10 for the last fifth. Data: configs/data/small.py.
