@@ -107,8 +107,30 @@ def test_vdnoc_is_equation_one_of_the_stored_depth(tiny_dataset):
 
 
 def test_storage_stays_under_the_budget(tiny_dataset):
-    size = sum(p.stat().st_size for p in (tiny_dataset / "shards").glob("*.zip"))
-    assert size / len(open_dataset(tiny_dataset)) < 200_000
+    """The shards hold what the format says and little more (render.shards): per sample the
+    mask as bits (S * S / 8 bytes), 5 bytes (uint16 depth + 3 int8 normals) per mask pixel, the
+    visible points as bits and its row of meta.npz (META_FIELDS' bytes, 376), plus at most 128
+    bytes of ZIP headers for its member (local 30 + central 46 + twice its 21-character name =
+    118); per shard at most 4 KB more (meta.npz's 12 .npy headers of 128 bytes and their ZIP
+    entries, shard.json, the end of archive: ~3.3 KB measured). The tiny dataset comes to
+    ~18.7 KB a sample against a bound 0.5% above; storing anything more per sample (a float32
+    image, unpacked bits, a second copy) breaks it, where the 200 KB this test allowed before
+    did not notice a 64 KB float32 depth crop added to every sample."""
+    from render.shards import META_FIELDS
+
+    ds = open_dataset(tiny_dataset)
+    shards = sorted((tiny_dataset / "shards").glob("*.zip"))
+    size = sum(p.stat().st_size for p in shards)
+    S = ds.manifest["crop_size"]
+    meta = sum(np.dtype(t).itemsize * int(np.prod(shape)) for t, shape in META_FIELDS.values())
+    payload = 0
+    for i in range(len(ds)):
+        s = ds[i]
+        payload += (S * S + 7) // 8 + 5 * int(s["mask"].sum()) + s["visible"].nbytes + meta
+    bound = payload + 128 * len(ds) + 4096 * len(shards)
+    assert size <= bound, (size / len(ds), bound / len(ds))
+    if ds.manifest["config"]["compress_level"] == 0:  # stored: every payload byte is there
+        assert size >= payload, (size, payload)
 
 
 def test_dataset_is_self_contained(tiny_dataset):
