@@ -66,10 +66,16 @@ def test_trials_write_a_table_and_resume_without_redoing(tmp_path, capsys):
     assert first["trials_per_min"] > 0
     lines = (out / "trials-heightmap.jsonl").read_text().splitlines()
     assert len(lines) == 2
-    # Physics decided it: every success has fingers apart and the can lifted.
-    for row in map(json.loads, lines):
-        if row["success"]:
-            assert row["finger_gap_m"] > 0.004 and row["lifted_m"] > 0.02
+    # The heightmap baseline grasps an upright-ish can in both smoke poses today (2 of 2): at
+    # least one success, so a run where every trial fails (a grasp frame off the object, fingers
+    # that never close, a lift check that never passes) fails here. Physics decided it: every
+    # success has fingers apart and the can lifted, and the summary counts the records.
+    rows = [json.loads(line) for line in lines]
+    successes = [row for row in rows if row["success"]]
+    assert successes, [row["reason"] for row in rows]
+    for row in successes:
+        assert row["finger_gap_m"] > 0.004 and row["lifted_m"] > 0.02
+    assert first["success"]["can"] == pytest.approx(len(successes) / len(rows))
     assert evaluate.main(args) == 0  # nothing left to do: the records are reused
     assert (out / "trials-heightmap.jsonl").read_text().splitlines() == lines
     assert json.loads(summary.read_text())["success"] == first["success"]
