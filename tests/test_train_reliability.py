@@ -3,6 +3,7 @@ worker (issue 30, items 2, 3, 7 and 11). Each run is ``python train.py`` in a su
 smoke network and a 40-sample 64 px dataset, so what is checked is what a user sees: the exit
 code, stderr, and the processes and shared memory left behind."""
 
+import contextlib
 import json
 import os
 import shutil
@@ -125,3 +126,189 @@ def test_a_tampered_dataset_ends_training_in_one_line(tmp_path, tiny64, tamper, 
     assert len(lines) == 1 and lines[0].startswith("error: "), lines
     assert message in lines[0] and str(data) in lines[0], lines[0]
     assert "regenerate" in lines[0] or "render.generate" in lines[0]
+
+
+# -------------------------------------------------------------------------- kills
+
+
+def session_processes(sid: int) -> dict[int, str]:
+    """{pid: command line} of the live (not zombie) processes of session ``sid``: a trainer
+    started with ``start_new_session`` and everything it started, reparented or not."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
+            if int(fields[3]) == sid and fields[0] != "Z":
+                found[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ")
+        except (OSError, ValueError):
+            continue  # it ended while being read
+    return {pid: cmd.decode(errors="replace").strip() for pid, cmd in found.items()}
+
+
+def kill_session(sid: int) -> None:
+    """SIGKILL every process left in session ``sid``, one by one (test clean-up): the resource
+    tracker last, after a moment to unlink the run's shared memory once the others are gone."""
+    procs = session_processes(sid)
+    tracker = [pid for pid, cmd in procs.items() if "resource_tracker" in cmd]
+    for pid in procs:
+        if pid not in tracker:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
+    _eventually(lambda: not set(tracker) & set(session_processes(sid)), 5.0)
+    for pid in session_processes(sid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, 9)
+
+
+def shm_entries() -> set[str]:
+    return set(os.listdir("/dev/shm"))
+
+
+def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.1):
+    """``condition()``'s first truthy value within ``timeout_s``, else a test failure."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"{what} within {timeout_s} s")
+        time.sleep(poll_s)
+
+
+def logged_steps(workdir: Path) -> int:
+    """The last step in ``workdir``'s metrics.jsonl (0 before the first row)."""
+    path = workdir / "metrics.jsonl"
+    if not path.exists():
+        return 0
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
+    return max((r["step"] for r in rows), default=0)
+
+
+class Trainer:
+    """``train.py`` with loader worker processes in its own session, running until killed."""
+
+    def __init__(self, tmp_path: Path, data: Path, workers: int = 2, steps: int = 1000):
+        tmp_path.mkdir(parents=True, exist_ok=True)
+        self.workdir = tmp_path / "run"
+        self.stderr = tmp_path / "stderr.txt"
+        self.shm_before = shm_entries()
+        command = train_command(self.workdir, data, f"--config.steps={steps}")
+        command += [f"--config.loader_workers={workers}", "--config.log_every=1"]
+        command += ["--config.checkpoint_every=100000", "--config.eval_every=100000"]
+        with self.stderr.open("w") as err:
+            self.process = subprocess.Popen(
+                command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
+            )
+        self.sid = self.process.pid
+
+    def wait_for_steps(self, steps: int, timeout_s: float = RUN_TIMEOUT_S) -> int:
+        def reached() -> int:
+            if self.process.poll() is not None:
+                pytest.fail(f"the trainer ended with {self.process.returncode}:\n{self.err()}")
+            done = logged_steps(self.workdir)
+            return done if done >= steps else 0
+
+        return wait_for(reached, timeout_s, f"the trainer logged no step {steps}", 0.2)
+
+    def workers(self) -> list[int]:
+        """The loader worker processes: children of the fork server, a child of the trainer."""
+        procs = session_processes(self.sid)
+        server = [p for p, cmd in procs.items() if "forkserver" in cmd]
+        return [p for p in procs if server and _parent(p) == server[0]]
+
+    def loading(self) -> bool:
+        """Whether both loader workers run and the batches' shared memory blocks exist."""
+        if self.process.poll() is not None:
+            pytest.fail(f"the trainer ended with {self.process.returncode}:\n{self.err()}")
+        made = shm_entries() - self.shm_before
+        return len(self.workers()) == 2 and any(name.startswith("psm_") for name in made)
+
+    def err(self) -> str:
+        return self.stderr.read_text()[-3000:]
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait(timeout=60)
+        kill_session(self.sid)
+
+
+def _parent(pid: int) -> int:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return -1
+    return int(stat[stat.rindex(")") + 2 :].split()[1])
+
+
+def test_a_killed_trainer_leaves_no_process_and_no_shared_memory(tmp_path, tiny64):
+    """Issue 30, item 2: after ``kill -9`` of a trainer with two loader workers, the fork
+    server, both workers and the resource tracker lived on (parent PID 1) holding 4 ``psm_*``
+    blocks and 5 semaphores in /dev/shm. Within 5 s of the kill, nothing the trainer started is
+    alive and every /dev/shm entry made during the run is gone."""
+    before = shm_entries()
+    trainer = Trainer(tmp_path, tiny64)
+    try:
+        # The loader starts before the step compiles: its workers, and the batches' blocks.
+        wait_for(trainer.loading, RUN_TIMEOUT_S, "the trainer started no loader workers")
+        trainer.process.kill()
+        trainer.process.wait(timeout=60)
+        left = lambda: not session_processes(trainer.sid) and not (shm_entries() - before)  # noqa: E731
+        if not _eventually(left, 5.0):
+            pytest.fail(
+                f"5 s after the kill: processes {session_processes(trainer.sid)}, /dev/shm "
+                f"entries {sorted(shm_entries() - before)}"
+            )
+    finally:
+        trainer.close()
+
+
+def _eventually(condition, timeout_s: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def _losses(workdir: Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["train/loss"] for r in rows if "train/loss" in r}
+
+
+@pytest.mark.slow  # two training runs of 24 steps with compilation: about a minute
+def test_a_killed_loader_worker_is_replaced_and_the_run_follows_its_trajectory(tmp_path, tiny64):
+    """Issue 30, item 3: a loader worker SIGKILLed mid-run ended training in a
+    ``BrokenProcessPool`` traceback, exit 1. New workers make the batches in flight again: the
+    run finishes with exit 0, stderr names the dead worker in one line, and every logged loss is
+    the uninterrupted run's (a batch is a function of its step)."""
+    steps = 24
+    killed = Trainer(tmp_path / "killed", tiny64, steps=steps)
+    try:
+        killed.wait_for_steps(2)
+        victim = killed.workers()[0]
+        os.kill(victim, 9)
+        assert killed.process.wait(timeout=RUN_TIMEOUT_S) == 0, killed.err()
+    finally:
+        killed.close()
+    err = killed.stderr.read_text()
+    assert "Traceback" not in err and err.count("loader: ") == 1, err[-3000:]
+    assert f"loader: loader worker {victim} was killed by SIGKILL; 2 new workers" in err
+    whole = Trainer(tmp_path / "whole", tiny64, steps=steps)
+    try:
+        assert whole.process.wait(timeout=RUN_TIMEOUT_S) == 0, whole.err()
+    finally:
+        whole.close()
+    a, b = _losses(killed.workdir), _losses(whole.workdir)
+    assert sorted(a) == sorted(b) == list(range(1, steps + 1))
+    for step in a:
+        assert a[step] == pytest.approx(b[step], rel=1e-5), step

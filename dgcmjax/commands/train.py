@@ -23,7 +23,8 @@ def one_line(error: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Train; 2 with one message on a bad config, a refused workdir or a tampered dataset, 1 when
-    the machine fails the work (a full disk while generating the data)."""
+    the machine fails the work (a full disk while generating the data, loader workers that keep
+    dying)."""
     if argv is None:
         from dgcmjax.training import allocator
 
@@ -31,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from configs.loader import ConfigError, config_command_line, load_config
     from dgcmjax.training import distributed
+    from dgcmjax.training.loader import LoaderError
     from dgcmjax.training.loop import train
     from dgcmjax.training.train_step import TrainingError
     from render.manifest import DatasetError, DatasetWriteError
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         # Before anything asks JAX for its devices: they are every process's once joined.
         processes = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
         summary = train(config, args.workdir, processes=processes)
-    except DatasetWriteError as err:  # the machine failed (a full disk) generating the data
+    except (DatasetWriteError, LoaderError) as err:  # the machine failed the work
         print(f"error: {err}", file=sys.stderr)
         return 1
     except (ConfigError, distributed.DistributedError, TrainingError) as err:

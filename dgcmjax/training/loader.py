@@ -5,18 +5,33 @@ workers build whole batches in any order and the consumer takes them in step ord
 batches, and so a run's trajectory, do not depend on how many workers made them. Worker
 processes start from a fork server (no JAX in them: they import numpy and ``render`` only) and
 open the dataset themselves.
+
+Failures. A worker dies with the process that made the pool: a thread in it waits on that
+process (a pidfd) and ends the worker the moment it is gone, so a SIGKILLed trainer leaves no
+worker behind, and with the workers gone the fork server and multiprocessing's resource tracker
+end too (each lives while a worker holds its pipe) and the tracker unlinks the batches' shared
+memory and the queues' semaphores. A worker that dies on its own (the OOM killer, a kill) is
+replaced: the pool is started again and the batches in flight are made again, the same bytes
+since a batch is a function of its step; after :data:`WORKER_RESTARTS` replacements a run ends
+with a :class:`LoaderError`.
 """
 
 from __future__ import annotations
 
 import collections
 import concurrent.futures
+import ctypes
 import multiprocessing as mp
 import os
 import queue
+import select
+import signal
+import sys
 import threading
+import time
 import warnings
 from collections.abc import Iterator
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -26,12 +41,56 @@ from dgcmjax.training.batches import PairBatch, PairSampler, SamplerSpec
 Layout = list[tuple[str, tuple, np.dtype]]
 _ALIGN = 64  # bytes: every array of a block starts on a cache line
 
+WORKER_RESTARTS = 3  # worker pools started again after a worker died, before a run gives up
+PARENT_GONE_EXIT = 70  # a worker's exit status when the process it served is gone
+_PR_SET_PDEATHSIG = 1  # prctl(2) option: a signal for this process when its parent ends
+
 _worker_sampler: PairSampler | None = None  # the sampler of this worker process
 
 
-def _start_worker(spec: SamplerSpec) -> None:
+class LoaderError(RuntimeError):
+    """The loader cannot make batches (its workers keep dying); the message says what to do."""
+
+
+def _start_worker(spec: SamplerSpec, owner: int) -> None:
+    """A worker's initializer: die with ``owner`` (the pool's process) and build the sampler."""
     global _worker_sampler
+    die_with(owner)
     _worker_sampler = spec.build()
+
+
+def die_with(owner: int) -> None:
+    """End this process as soon as process ``owner`` ends (a daemon thread waits on a pidfd of
+    it, or polls where pidfds are missing), and with SIGKILL when this process's parent (the fork
+    server) ends (Linux's parent-death signal)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the thread below still watches the owner
+        pass
+    threading.Thread(target=_exit_when_gone, args=(owner,), daemon=True, name="owner").start()
+
+
+def _exit_when_gone(owner: int) -> None:
+    """Block until process ``owner`` ends, then end this process at once."""
+    try:
+        fd = os.pidfd_open(owner)
+    except (AttributeError, OSError):  # no pidfds (old kernel, not Linux), or already gone
+        while _alive(owner):
+            time.sleep(0.2)
+    else:
+        select.select([fd], [], [])  # readable once the process has ended
+    os._exit(PARENT_GONE_EXIT)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _worker_batch(step: int, positive_rows: range | None, negative_rows: range | None) -> PairBatch:
@@ -124,30 +183,58 @@ def batches(
     layout = PairBatch.layout(len(positive_rows), len(negative_rows), sampler.ds.size)
     context = mp.get_context("forkserver")
     context.set_forkserver_preload(["dgcmjax.training.batches"])
-    pool = concurrent.futures.ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=context,
-        initializer=_start_worker,
-        initargs=(sampler.spec(),),
-    )
+    spec = sampler.spec()
+
+    def new_pool() -> concurrent.futures.ProcessPoolExecutor:
+        return concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=context,
+            initializer=_start_worker,
+            initargs=(spec, os.getpid()),
+        )
+
+    def submit(step: int, block: shared_memory.SharedMemory | None) -> concurrent.futures.Future:
+        if block is None:
+            return pool.submit(_worker_batch, step, positive_rows, negative_rows)
+        return pool.submit(
+            _worker_batch_into, step, positive_rows, negative_rows, layout, block.name
+        )
+
+    pool = new_pool()
     blocks = _shared_blocks(depth, _block_bytes(layout))
     free = collections.deque(blocks or [None] * depth)
     pending: collections.deque = collections.deque()
-    step = start
+    step, restarts = start, 0
     try:
         while True:
-            while free:
-                block = free.popleft()
-                if block is None:
-                    future = pool.submit(_worker_batch, step, positive_rows, negative_rows)
-                else:
-                    future = pool.submit(
-                        _worker_batch_into, step, positive_rows, negative_rows, layout, block.name
-                    )
-                pending.append((step, block, future))
-                step += 1
-            done_step, block, future = pending.popleft()
-            result = future.result()  # raises what the worker raised
+            try:
+                while free:
+                    future = submit(step, free[0])
+                    pending.append((step, free.popleft(), future))
+                    step += 1
+                done_step, block, future = pending[0]
+                result = future.result()  # raises what the worker raised
+            except BrokenProcessPool:  # a worker died: the same batches from new workers
+                deaths = _worker_deaths(pool)
+                restarts += 1
+                if restarts > WORKER_RESTARTS:
+                    raise LoaderError(
+                        f"loader worker processes died {restarts} times ({deaths}): the machine "
+                        "may be short of memory; lower --config.loader_workers (0 makes batches "
+                        "in a thread) and run the same command again to resume"
+                    ) from None
+                print(
+                    f"loader: {deaths}; {workers} new workers make batches "
+                    f"{pending[0][0]}-{pending[-1][0]} again (replacement {restarts} of "
+                    f"{WORKER_RESTARTS})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                pool.shutdown(wait=True, cancel_futures=True)
+                pool = new_pool()
+                pending = collections.deque((k, b, submit(k, b)) for k, b, _ in pending)
+                continue
+            pending.popleft()
             batch = result if block is None else _read_block(block, layout)
             free.append(block)
             yield done_step, batch
@@ -156,6 +243,32 @@ def batches(
         for block in blocks or []:
             block.close()
             block.unlink()
+
+
+def _worker_deaths(pool: concurrent.futures.ProcessPoolExecutor) -> str:
+    """What ended a broken pool's workers, e.g. "loader worker 4242 was killed by SIGKILL" (the
+    pool's own process table; the others were then ended by the pool itself)."""
+    processes = getattr(pool, "_processes", None) or {}
+    deadline = time.monotonic() + 5.0
+    codes = {}
+    for pid, process in list(processes.items()):
+        process.join(max(0.0, deadline - time.monotonic()))
+        codes[pid] = process.exitcode
+    # The pool ends the others with SIGTERM; 255 is a fork server child whose status was lost.
+    killed = [(pid, c) for pid, c in codes.items() if c not in (None, -signal.SIGTERM, 255)]
+    if not killed:
+        return "a loader worker process died"
+    parts = []
+    for pid, code in killed:
+        if code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            parts.append(f"loader worker {pid} was killed by {name}")
+        else:
+            parts.append(f"loader worker {pid} exited with status {code}")
+    return ", ".join(parts)
 
 
 def _thread_batches(
