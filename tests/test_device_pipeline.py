@@ -334,3 +334,25 @@ def test_two_processes_build_the_batches_one_process_builds(smoke_data, tmp_path
     assert sorted(a) == sorted(b) == [2, 4]
     for step in a:
         assert a[step] == pytest.approx(b[step], rel=1e-5), step
+
+
+def test_the_occluder_hides_a_half_plane_of_the_drawn_count(smoke_data):
+    """Every hidden pixel lies further along the direction than every visible one, and the
+    count is round(fraction n) up to pixels tied at the edge (checked against the host rule)."""
+    ds = open_dataset(smoke_data)
+    masks = [ds[i]["mask"] for i in range(0, len(ds), max(1, len(ds) // 40))]
+    S = masks[0].shape[0]
+    rows, cols = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
+    occlude = jax.jit(device_pairs.occluder, static_argnums=2)
+    for k, mask in enumerate(masks * 5):
+        key = jax.random.key(k)
+        hidden, fraction = jax.device_get(occlude(key, mask, 0.5))
+        _, k_angle = jax.random.split(key)
+        angle = float(jax.random.uniform(k_angle, (), jax.numpy.float32, 0.0, 2 * np.pi))
+        along = cols * np.cos(angle) + rows * np.sin(angle)
+        want = round(float(fraction) * mask.sum())
+        assert not (hidden & ~mask).any()
+        assert int(hidden.sum()) == want, (k, int(hidden.sum()), want)
+        if hidden.any() and (mask & ~hidden).any():
+            # the occluder's direction is fixed-point, 4e-6 rad: 3e-4 px across the crop
+            assert along[hidden].min() >= along[mask & ~hidden].max() - 1e-3, k

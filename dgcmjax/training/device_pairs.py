@@ -88,31 +88,56 @@ def target(views: Views, i: dict[str, Array], e: Array) -> Array:
     return jnp.where(i["mask"][..., None], v, 0.0)
 
 
+ALONG_SCALE = 2**18  # fixed-point units a pixel of ``along``: exact integer arithmetic
+
+
 def occluder(key: Array, mask: Array, max_fraction: float, steps: int = 32) -> tuple[Array, Array]:
     """(S, S) bool pixels of ``mask`` a half-plane hides, and the fraction drawn for it.
 
-    The edge is placed by bisection on ``along`` (px) so that the half-plane holds the
-    ``count`` pixels the fraction asks for (the host sorts instead: a sort of S^2 values costs
-    several times as much here); ``steps`` halvings reach float32's resolution, and pixels whose
-    ``along`` ties within it at the edge are hidden together.
+    The half-plane holds the ``count`` = round(fraction n) pixels furthest along a random
+    direction, ``along = col cos + row sin`` (px), as the host's sort finds them; here its edge is
+    the count-th largest ``along`` found by bisection. ``along`` is fixed-point (1 / 2^18 px, the
+    direction rounded to 4e-6 rad) so that every comparison is exact: XLA may compute a mask
+    again inside each fusion that reads it, and float rounding contracted differently there
+    would disagree at the edge. Each bisection step counts in O(S): along the lines of pixels
+    most nearly parallel to the direction (rows when |cos| >= |sin|, else columns), the pixels
+    past the edge are a suffix, read from a table of suffix counts. Pixels tied exactly at the
+    edge are hidden together.
     """
     k_fraction, k_angle = jax.random.split(key)
     fraction = jax.random.uniform(k_fraction, (), jnp.float32, 0.0, max_fraction)
     count = jnp.round(fraction * mask.sum()).astype(jnp.int32)
     angle = jax.random.uniform(k_angle, (), jnp.float32, 0.0, 2 * jnp.pi)
     S = mask.shape[0]
-    rows, cols = jnp.meshgrid(jnp.arange(S), jnp.arange(S), indexing="ij")
-    along = jnp.where(mask, cols * jnp.cos(angle) + rows * jnp.sin(angle), -jnp.inf)
-    reach = jnp.float32(2 * S)  # |along| < sqrt(2) S
+    if 4 * S * ALONG_SCALE >= 2**31:
+        raise ValueError(f"crops of {S} px overflow the occluder's int32 fixed point")
+    cos = jnp.round(jnp.cos(angle) * ALONG_SCALE).astype(jnp.int32)
+    sin = jnp.round(jnp.sin(angle) * ALONG_SCALE).astype(jnp.int32)
+    # Lines along the dominant axis: along = j * a + i * b on line i at position j, |a| >= |b|.
+    rows_first = jnp.abs(cos) >= jnp.abs(sin)
+    lines = jnp.where(rows_first, mask, mask.T)
+    a, b = jnp.where(rows_first, cos, sin), jnp.where(rows_first, sin, cos)
+    lines = jnp.where(a < 0, lines[:, ::-1], lines)  # positions counted against the direction
+    offset = jnp.where(a < 0, (S - 1) * a, 0)  # along = j |a| + i b + offset on flipped lines
+    suffix = jnp.cumsum(lines[:, ::-1], axis=1, dtype=jnp.int32)[:, ::-1]  # pixels at >= j
+    suffix = jnp.concatenate([suffix, jnp.zeros((S, 1), jnp.int32)], axis=1)
+    line = jnp.arange(S, dtype=jnp.int32)
 
-    def halve(_, bounds):  # invariant: at least `count` pixels at or above lo, fewer above hi
+    def at_or_above(t):
+        first = -((line * b + offset - t) // jnp.abs(a))  # ceil((t - i b - offset) / |a|)
+        return suffix[line, jnp.clip(first, 0, S)].sum()
+
+    def halve(_, bounds):  # invariant: at least `count` pixels at or above lo, fewer at hi
         lo, hi = bounds
-        mid = (lo + hi) / 2
-        enough = (along >= mid).sum() >= count
+        mid = lo + (hi - lo) // 2
+        enough = at_or_above(mid) >= count
         return jnp.where(enough, mid, lo), jnp.where(enough, hi, mid)
 
+    reach = jnp.int32(2 * S * ALONG_SCALE)  # |along| < sqrt(2) S
     lo, _ = jax.lax.fori_loop(0, steps, halve, (-reach, reach))
-    return (along >= lo) & (count > 0), fraction
+    rows, cols = jnp.meshgrid(line, line, indexing="ij")
+    along = cols * cos + rows * sin
+    return mask & (along >= lo) & (count > 0), fraction
 
 
 @functools.cache
