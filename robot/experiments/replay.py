@@ -27,7 +27,7 @@ from robot.scene import SceneConfig, build_scene_spec
 if TYPE_CHECKING:
     import viser
 
-#: The phases of a record's ``qpos``, in the order they happen (robot/execution.py's names).
+#: The phases of a record's ``qpos``, in the order they happen (robot/execution's names).
 MOMENTS = (
     "rest",
     "the move to the pre-grasp",
