@@ -169,9 +169,15 @@ def test_the_prior_experience_is_reused_only_under_the_settings_it_was_built_wit
 
 
 def test_semantic_runs_on_two_mugs_and_accounts_for_every_view():
-    """``evaluate.py semantic`` end to end on two mugs, one handle experience each (stored
-    mirrored too), two queries each: every view rendered is a query, an experience, unused or
-    counted as hiding its handle, and the summary says how it was run."""
+    """``evaluate.py semantic`` end to end on three mugs, two handle experiences each (stored
+    mirrored too, the protocol's), two queries each: every view rendered is a query, an
+    experience, unused or counted as hiding its handle, and the summary says how it was run.
+
+    The transfer must put some best grasps on the handle: 3 of the 6 queries today (3 with the
+    centre within 3 cm; docs/results.md: 33 of 48 at the paper's settings). The floor, 1 of 6,
+    leaves two queries of margin; a transfer that keeps the experience's orientation (rotation
+    replaced by the identity) gets none. Two mugs with one experience each, as this test ran
+    before, put none on the handle, so no floor could be set there."""
     import dataclasses
 
     from configs.loader import load_config
@@ -181,20 +187,22 @@ def test_semantic_runs_on_two_mugs_and_accounts_for_every_view():
     config = load_config(
         SMOKE,
         [
-            "--config.target_instances=(5,6)",
-            "--config.semantic_experiences_per_mug=1",
+            "--config.target_instances=(5,6,7)",
+            "--config.semantic_experiences_per_mug=2",
             "--config.semantic_queries_per_mug=2",
         ],
     )
     summary = run_semantic(config, str(HANDLES_MODEL))
-    assert summary["queries"] == 4 and summary["experiences_per_mug"] == 1
+    assert summary["queries"] == 6 and summary["experiences_per_mug"] == 2
     assert summary["mirrored_experiences"] and summary["depth_noise"]
     assert summary["transfer"] == json.loads(json.dumps(dataclasses.asdict(DEFAULT_SETTINGS)))
-    used = summary["queries"] + 2 * summary["experiences_per_mug"]
+    mugs = len(summary["views_per_mug"])
+    assert mugs == 3
+    used = summary["queries"] + mugs * summary["experiences_per_mug"]
     accounted = used + summary["views_with_handle_visible_unused"]
     assert accounted + summary["views_with_handle_hidden"] == sum(summary["views_per_mug"])
-    assert 0 <= summary["on_handle_hits"] <= summary["on_handle_position_hits"] <= 4
-    assert summary["on_handle"] == summary["on_handle_hits"] / 4
+    assert 1 <= summary["on_handle_hits"] <= summary["on_handle_position_hits"] <= 6
+    assert summary["on_handle"] == summary["on_handle_hits"] / 6
 
 
 def test_a_run_of_some_protocol_objects_repeats_the_protocols_trials():
