@@ -97,11 +97,86 @@ def test_the_cpu_tuned_step_computes_what_xla_defaults_compute(smoke_data):
         assert float(np.abs(a - b).max()) <= 1e-3 * scale
 
 
-def test_bench_reports_the_issue_figures_as_medians_of_alternating_rounds(smoke_data, tmp_path):
-    from dgcmjax.training import throughput
+def layer_flops(config, batch) -> float:
+    """Multiply-add FLOPs of a training step counted from the smoke network's own layers: each
+    convolution, transposed convolution and dense layer called on ``batch`` (shapes recorded
+    as the forward pass runs) costs 2 * N * H_out * W_out * k^2 * Cin * Cout (a dense layer
+    2 * N * Cin * Cout), and the step runs it three times (forward, the input's gradient, the
+    kernel's), twice for the first convolutions on the normals and VD-NOC images, whose input
+    gradient nobody needs. A transposed convolution is counted as it runs (dgcmjax.network.conv
+    .SubpixelConvTranspose): a stride-1 convolution of the undilated input with
+    D = ceil(k / s) taps and s^2 * Cout outputs."""
+    import jax
+    from flax import nnx
 
-    report = throughput.run(smoke(smoke_data), steps=1, workdir=tmp_path, rounds=3)
+    from dgcmjax.network import conv
+    from dgcmjax.network.flax_model import DGCMNet
+    from dgcmjax.training import train_step
+
+    calls = []
+
+    def recording(cls, kind):
+        original = cls.__call__
+
+        def call(self, x):
+            y = original(self, x)
+            calls.append((kind, self.kernel.shape, x.shape, y.shape))
+            return y
+
+        return original, call
+
+    patched = [(conv.Conv, "conv"), (conv.SubpixelConvTranspose, "up"), (nnx.Linear, "dense")]
+    originals = []
+    for cls, kind in patched:
+        original, call = recording(cls, kind)
+        originals.append(original)
+        cls.__call__ = call
+    try:  # shapes only: an abstract model traced on the batch's shapes
+        cfg = train_step.model_config(config)
+        graphdef, abstract = nnx.split(nnx.eval_shape(lambda: DGCMNet(cfg, rngs=nnx.Rngs(0))))
+        shapes = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch.items()}
+        jax.eval_shape(lambda s, b: train_step.forward(nnx.merge(graphdef, s), b), abstract, shapes)
+    finally:
+        for (cls, _), original in zip(patched, originals, strict=True):
+            cls.__call__ = original
+    total = 0.0
+    for kind, kernel, x, y in calls:
+        if kind == "dense":
+            cin, cout = kernel
+            flops = 2.0 * x[0] * cin * cout
+        elif kind == "conv":
+            k, _, cin, cout = kernel
+            flops = 2.0 * y[0] * y[1] * y[2] * k * k * cin * cout
+        else:
+            k, _, cin, cout = kernel
+            s = y[1] // x[1]
+            D = -(-k // s)
+            flops = 2.0 * x[0] * x[1] * x[2] * D * D * cin * s * s * cout
+        total += (2 if kind == "conv" and cin == 3 else 3) * flops
+    assert {kind for kind, *_ in calls} == {"conv", "up", "dense"}, calls
+    return total
+
+
+def test_bench_reports_the_issue_figures_as_medians_of_alternating_rounds(smoke_data, tmp_path):
+    """The bench measures the step's FLOPs (XLA's cost analysis of the lowered step): they
+    agree with the network's layers counted by hand (layer_flops) within 2 % (0.9992 of it
+    measured: what the hand count leaves out, batch norm, activations, the losses and Adam, is
+    a few FLOPs an activation or parameter against ~2 * 9 * C a convolution output), so a step
+    that lost or doubled a layer, a count of the wrong batch or a cost analysis of the wrong
+    module would not pass. Then the report's figures follow from its rounds."""
+    from dgcmjax.training import throughput
+    from dgcmjax.training.batches import PairSampler
+    from render.dataset import open_dataset
+
+    config = smoke(smoke_data)
+    report = throughput.run(config, steps=1, workdir=tmp_path, rounds=3)
     pairs = report["config"]["pairs_per_batch"]
+    ds = open_dataset(smoke_data)
+    sampler = PairSampler(
+        ds, range(len(ds.object_ids)), config.batch_positive, config.batch_negative, seed=0
+    )
+    counted = layer_flops(config, sampler.batch(0).arrays())
+    assert report["step_flops"] == pytest.approx(counted, rel=0.02), report["step_flops"] / counted
     assert report["devices"] >= 1 and len(report["rounds"]) == 3
     for r in report["rounds"]:
         assert r["achieved_gflops"] == pytest.approx(
