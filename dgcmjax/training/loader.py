@@ -20,11 +20,9 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import ctypes
 import multiprocessing as mp
 import os
 import queue
-import select
 import signal
 import sys
 import threading
@@ -37,13 +35,12 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from dgcmjax.training.batches import PairBatch, PairSampler, SamplerSpec
+from dgcmjax.training.supervisor import PARENT_GONE_EXIT, die_with  # noqa: F401 (re-exported)
 
 Layout = list[tuple[str, tuple, np.dtype]]
 _ALIGN = 64  # bytes: every array of a block starts on a cache line
 
 WORKER_RESTARTS = 3  # worker pools started again after a worker died, before a run gives up
-PARENT_GONE_EXIT = 70  # a worker's exit status when the process it served is gone
-_PR_SET_PDEATHSIG = 1  # prctl(2) option: a signal for this process when its parent ends
 
 _worker_sampler: PairSampler | None = None  # the sampler of this worker process
 
@@ -57,40 +54,6 @@ def _start_worker(spec: SamplerSpec, owner: int) -> None:
     global _worker_sampler
     die_with(owner)
     _worker_sampler = spec.build()
-
-
-def die_with(owner: int) -> None:
-    """End this process as soon as process ``owner`` ends (a daemon thread waits on a pidfd of
-    it, or polls where pidfds are missing), and with SIGKILL when this process's parent (the fork
-    server) ends (Linux's parent-death signal)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the thread below still watches the owner
-        pass
-    threading.Thread(target=_exit_when_gone, args=(owner,), daemon=True, name="owner").start()
-
-
-def _exit_when_gone(owner: int) -> None:
-    """Block until process ``owner`` ends, then end this process at once."""
-    try:
-        fd = os.pidfd_open(owner)
-    except (AttributeError, OSError):  # no pidfds (old kernel, not Linux), or already gone
-        while _alive(owner):
-            time.sleep(0.2)
-    else:
-        select.select([fd], [], [])  # readable once the process has ended
-    os._exit(PARENT_GONE_EXIT)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _worker_batch(step: int, positive_rows: range | None, negative_rows: range | None) -> PairBatch:
