@@ -251,10 +251,14 @@ def check_peers(
             raise PeerMismatch(problem)
 
 
+LEAVE_GRACE_S = 2.0  # process 0 outlives the others' leaving by this much (their own exit)
+
+
 def leave(processes: Processes, timeout_s: float) -> None:
     """Say this process is leaving after a refusal; process 0 (whose exit ends the
     coordination service, and so the others at once) first waits up to ``timeout_s`` for every
-    other process to say so too."""
+    other process to say so too, then :data:`LEAVE_GRACE_S` for them to end with their own
+    status."""
     client = _client()
     if client is None:
         return
@@ -268,6 +272,7 @@ def leave(processes: Processes, timeout_s: float) -> None:
             client.blocking_key_value_get(f"{_KEY}/left/{k}", remaining)
     except Exception:  # the runtime's own error type: a process left without saying so
         return
+    time.sleep(LEAVE_GRACE_S)
 
 
 def _difference(k: int, theirs: Mapping[str, Any], first: Mapping[str, Any], me: int) -> str | None:
