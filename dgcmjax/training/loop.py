@@ -95,6 +95,21 @@ def _image_grid(normals: np.ndarray, target: np.ndarray, pred: np.ndarray, mask:
     return grid.transpose(2, 0, 1)
 
 
+def host_sampler(
+    config: ml_collections.ConfigDict, ds: Dataset, objects: list[int], processes: Processes
+) -> tuple[PairSampler, tuple[range, range]]:
+    """The host pipeline's sampler of ``objects`` and this process's positive and negative rows."""
+    augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
+    sampler = PairSampler(
+        ds, objects, config.batch_positive, config.batch_negative, config.seed, augment
+    )
+    rows = (
+        distributed.local_rows(config.batch_positive, processes),
+        distributed.local_rows(config.batch_negative, processes),
+    )
+    return sampler, rows
+
+
 class Logger:
     def __init__(self, workdir: Path) -> None:
         from tensorboardX import SummaryWriter
@@ -141,7 +156,6 @@ def train(
     if ds is None:
         ds = ensure_dataset(config, workdir)
     train_objects, held_objects = split_objects(ds, config.holdout_per_class)
-    augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
     pipeline, plan = device_pipeline.choose(config, ds, train_objects, mesh.devices.size)
     train_step.check_pipeline(workdir, pipeline, mesh.devices.size)
     graphdef, eval_graphdef, state, optimizer = train_step.build(config)
@@ -155,13 +169,7 @@ def train(
             flush=True,
         )
     else:
-        sampler = PairSampler(
-            ds, train_objects, config.batch_positive, config.batch_negative, config.seed, augment
-        )
-        rows = (
-            distributed.local_rows(config.batch_positive, processes),
-            distributed.local_rows(config.batch_negative, processes),
-        )
+        sampler, rows = host_sampler(config, ds, train_objects, processes)
         host_step = train_step.make_step(graphdef, optimizer, mesh)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     state = jax.device_put(state, replicated)

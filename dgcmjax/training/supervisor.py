@@ -26,6 +26,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+from render.tempfiles import pid_alive
+
 PARENT_GONE_EXIT = 70  # the exit status of a process whose owner is gone (:func:`die_with`)
 _PR_SET_PDEATHSIG = 1  # prctl(2) option: a signal for this process when its parent ends
 DRAIN_S = 2.0  # seconds the relay waits for the rest of a child's output after it ended
@@ -69,21 +71,11 @@ def _exit_when_gone(owner: int) -> None:
     try:
         fd = os.pidfd_open(owner)
     except (AttributeError, OSError):  # no pidfds (old kernel, not Linux), or already gone
-        while _alive(owner):
+        while pid_alive(owner):
             time.sleep(0.2)
     else:
         select.select([fd], [], [])  # readable once the process has ended
     os._exit(PARENT_GONE_EXIT)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def explain(log: str, context: RunContext) -> str:

@@ -43,8 +43,7 @@ def worker(argv: list[str]) -> None:
 
     from configs.loader import load_config
     from dgcmjax.training import device_pipeline, train_step
-    from dgcmjax.training.batches import AugmentConfig, PairSampler
-    from dgcmjax.training.loop import SINGLE_PROCESS, split_objects
+    from dgcmjax.training.loop import SINGLE_PROCESS, host_sampler, split_objects
     from render.dataset import open_dataset
 
     processes = processes or SINGLE_PROCESS
@@ -60,14 +59,7 @@ def worker(argv: list[str]) -> None:
         step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
         inputs = [views.arrays] * (steps + 1)
     else:
-        augment = AugmentConfig(config.occlusion_max, config.noise_sigma)
-        sampler = PairSampler(
-            ds, objects, config.batch_positive, config.batch_negative, config.seed, augment
-        )
-        rows = (
-            distributed.local_rows(config.batch_positive, processes),
-            distributed.local_rows(config.batch_negative, processes),
-        )
+        sampler, rows = host_sampler(config, ds, objects, processes)
         step = train_step.make_step(graphdef, optimizer, mesh)
         inputs = [
             train_step.shard_batch(sampler.batch(s, *rows).arrays(), mesh) for s in range(steps + 1)
