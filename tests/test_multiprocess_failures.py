@@ -107,7 +107,7 @@ def test_the_coordinator_listens_where_told_and_a_missing_process_ends_it(tmp_pa
     aborted with a stack dump. It listens on 127.0.0.1 only (or the ``--bind`` address), and
     ends after ``--init-timeout`` with one line saying who did not join."""
     port = free_port()
-    extra = ["--init-timeout", "15"] + (["--bind", f"{bind}:{port}"] if bind else [])
+    extra = ["--init-timeout", "8"] + (["--bind", f"{bind}:{port}"] if bind else [])
     log = tmp_path / "process-0.txt"
     process = start(command(tmp_path / "run", port, 0, 2, *extra), log)
     try:
@@ -121,17 +121,17 @@ def test_the_coordinator_listens_where_told_and_a_missing_process_ends_it(tmp_pa
         got = {a.ipv4_mapped or a if a.version == 6 else a for a in got}
         assert got == want, f"listening on {seen} (want only {want})"
     finally:
-        code, lines = finish(process, log, STARTUP_S + 15 + 30)
+        code, lines = finish(process, log, STARTUP_S + 8 + 30)
     assert code == 1
     line = one_clean_line(lines)
     assert line.startswith("error: process 0 of 2: not all 2 processes joined the coordinator")
-    assert "within 15 s (--init-timeout)" in line
+    assert "within 8 s (--init-timeout)" in line
 
 
 def test_a_process_whose_coordinator_never_comes_ends_in_one_line(tmp_path):
     log = tmp_path / "process-1.txt"
     started = time.monotonic()
-    cmd = command(tmp_path / "run", free_port(), 1, 2, "--init-timeout", "10")
+    cmd = command(tmp_path / "run", free_port(), 1, 2, "--init-timeout", "8")
     code, lines = finish(start(cmd, log), log, STARTUP_S + 40)
     assert code == 1 and time.monotonic() - started < STARTUP_S + 40
     line = one_clean_line(lines)
