@@ -41,7 +41,7 @@ class DeviceViews:
 
     arrays: dict[str, jax.Array]
     recipe: PairRecipe
-    bytes_per_device: int  # the largest share's bytes, padding included
+    bytes_per_device: int  # a window's bytes on a device, padding included (ViewPlan's)
 
     @property
     def num_shares(self) -> int:

@@ -55,18 +55,6 @@ class ViewShare:
     anchor_count: np.ndarray  # (O,) int32 anchors of each object
     objects: tuple[int, ...]  # the dataset's object index of each slot
 
-    @property
-    def num_views(self) -> int:
-        return len(self.sample_index)
-
-    def nbytes(self) -> int:
-        """Bytes the share's arrays take (what a device holds of it, before padding)."""
-        return sum(
-            getattr(self, f.name).nbytes
-            for f in dataclasses.fields(self)
-            if isinstance(getattr(self, f.name), np.ndarray) and f.name != "sample_index"
-        )
-
 
 def view_bytes(crop_size: int) -> int:
     """Bytes of one view's images and numbers on the device (partners not counted)."""
