@@ -52,12 +52,16 @@ def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
 
 
 def learning_rate(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """``lr`` divided by ``lr_decay_factor`` every ``lr_decay_steps`` steps (paper: 10, 5 epochs)."""
-    boundaries = {
-        k * config.lr_decay_steps: 1.0 / config.lr_decay_factor
-        for k in range(1, max(1, config.steps // config.lr_decay_steps) + 1)
-    }
-    return optax.piecewise_constant_schedule(config.lr, boundaries)
+    """``lr`` divided by ``lr_decay_factor`` every ``lr_decay_steps`` steps (paper: 10, 5 epochs).
+
+    A staircase exponential decay: constant cost to build and to evaluate whatever ``steps``.
+    """
+    return optax.exponential_decay(
+        init_value=config.lr,
+        transition_steps=config.lr_decay_steps,
+        decay_rate=1.0 / config.lr_decay_factor,
+        staircase=True,
+    )
 
 
 def build(config: ml_collections.ConfigDict, init_weights: bool = True):
