@@ -122,8 +122,14 @@ def build_manifest(
     }
 
 
-def check_compatible(existing: dict, manifest: dict, root: Path) -> None:
-    """Refuse to add shards to a directory made from another config (or shard split)."""
+def check_compatible(
+    existing: dict,
+    manifest: dict,
+    root: Path,
+    fix: str = "use another --out directory, or delete this one to regenerate it",
+) -> None:
+    """Refuse to add shards to (or train from) a directory made from another config (or shard
+    split); ``fix`` ends the message."""
     keys = ("config", "num_shards", "format")
     diff = [k for k in keys if existing.get(k) != manifest.get(k)]
     if not diff:
@@ -134,8 +140,7 @@ def check_compatible(existing: dict, manifest: dict, root: Path) -> None:
         fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     raise DatasetError(
         f"{root} already holds a dataset made with a different "
-        f"{', '.join(diff)}{f' (fields: {fields})' if fields else ''}; use another --out "
-        "directory, or delete this one to regenerate it"
+        f"{', '.join(diff)}{f' (fields: {fields})' if fields else ''}; {fix}"
     )
 
 

@@ -477,3 +477,13 @@ def test_a_batch_that_does_not_divide_over_the_devices_fails_first(tmp_path):
     assert "stale 2 9" in lines, result.stdout + err
     assert "renders 64 px crops but the model takes 96 px" in err
     assert "Traceback" not in err and "holds checkpoints" not in err
+
+
+def test_a_dataset_made_from_another_data_config_is_refused_naming_the_field(smoke_data):
+    from render.manifest import DatasetError
+
+    overrides = (*smoke(smoke_data).data.overrides, "--config.seed=12345")
+    other = smoke(smoke_data, f"--config.data.overrides={overrides!r}")
+    with pytest.raises(DatasetError, match=r"fields: \['seed'\].*--config.data.dir"):
+        ensure_dataset(other, smoke_data.parent)
+    assert ensure_dataset(smoke(smoke_data), smoke_data.parent).root == smoke_data
