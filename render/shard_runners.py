@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from configs.loader import ConfigError
 from render.dataset_plan import shard_range
+from render.lifetime import die_with
 from render.manifest import (
     DatasetWriteError,
     StoredObjects,
@@ -70,7 +71,8 @@ _worker: dict = {}
 RENDER_BATCH = 16  # samples rendered together (render.synth.SampleRenderer.render_batch)
 
 
-def _init_worker(config_dict: dict, out: str, queue) -> None:
+def _init_worker(config_dict: dict, out: str, queue, owner: int) -> None:
+    die_with(owner)  # a killed generate leaves no renderer behind
     os.environ.setdefault("MUJOCO_GL", "egl")
     config = ml_collections.ConfigDict(config_dict)
     manifest = read_manifest(Path(out))
@@ -114,7 +116,10 @@ def run_pool(
     queue = ctx.Queue()
     stats: dict[str, float] = {}
     executor = ProcessPoolExecutor(
-        workers, ctx, initializer=_init_worker, initargs=(config.to_dict(), str(out), queue)
+        workers,
+        ctx,
+        initializer=_init_worker,
+        initargs=(config.to_dict(), str(out), queue, os.getpid()),
     )
     try:
         pending = {executor.submit(_run_shard, k) for k in todo}

@@ -154,7 +154,7 @@ def test_a_worker_ends_when_the_process_it_serves_ends():
     owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     code = (
         "import sys, time\n"
-        "from dgcmjax.training.loader import die_with\n"
+        "from render.lifetime import die_with\n"
         "die_with(int(sys.argv[1]))\n"
         "print('watching', flush=True)\n"
         "time.sleep(60)\n"

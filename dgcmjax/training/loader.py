@@ -35,7 +35,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from dgcmjax.training.batches import PairBatch, PairSampler, SamplerSpec
-from dgcmjax.training.supervisor import PARENT_GONE_EXIT, die_with  # noqa: F401 (re-exported)
+from render.lifetime import PARENT_GONE_EXIT, die_with  # noqa: F401 (re-exported)
 
 Layout = list[tuple[str, tuple, np.dtype]]
 _ALIGN = 64  # bytes: every array of a block starts on a cache line

@@ -9,12 +9,11 @@ keeps the runtime's own log lines and stack dumps out of the terminal,
 and when the child ends, ends with its status, after one line ``error: process K of N: ...``
 saying why when the child did not say so itself (and naming a file that keeps the runtime's
 lines). The child dies with the parent (a kill of the
-command leaves no trainer behind): :func:`die_with`.
+command leaves no trainer behind): :func:`render.lifetime.die_with`.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import re
 import select
@@ -23,13 +22,10 @@ import socket
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import dataclass
 
-from render.tempfiles import pid_alive
+from render.lifetime import PARENT_GONE_EXIT, die_with
 
-PARENT_GONE_EXIT = 70  # the exit status of a process whose owner is gone (:func:`die_with`)
-_PR_SET_PDEATHSIG = 1  # prctl(2) option: a signal for this process when its parent ends
 DRAIN_S = 2.0  # seconds the relay waits for the rest of a child's output after it ended
 KEPT_BYTES = 4 * 2**20  # of the runtime's lines, for the log a failure names
 #: Lines of the runtime, not of the program: absl/glog records (``E1224 21:16:14.831035  29760
@@ -52,30 +48,6 @@ class RunContext:
     coordinator: str
     init_timeout_s: float
     peer_timeout_s: float
-
-
-def die_with(owner: int) -> None:
-    """End this process as soon as process ``owner`` ends (a daemon thread waits on a pidfd of
-    it, or polls where pidfds are missing), and with SIGKILL when this process's parent ends
-    (Linux's parent-death signal)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the thread below still watches the owner
-        pass
-    threading.Thread(target=_exit_when_gone, args=(owner,), daemon=True, name="owner").start()
-
-
-def _exit_when_gone(owner: int) -> None:
-    """Block until process ``owner`` ends, then end this process at once."""
-    try:
-        fd = os.pidfd_open(owner)
-    except (AttributeError, OSError):  # no pidfds (old kernel, not Linux), or already gone
-        while pid_alive(owner):
-            time.sleep(0.2)
-    else:
-        select.select([fd], [], [])  # readable once the process has ended
-    os._exit(PARENT_GONE_EXIT)
 
 
 def explain(log: str, context: RunContext) -> str:
