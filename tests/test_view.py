@@ -361,6 +361,8 @@ CRAFTED = {  # issue 30, item 6: each was a traceback (or a view of a 0-focal-le
     "experience-id-text": (("failures",), [{"experience_id": "x", "reason": "r"}], "experience id"),
     "width-huge": (("proposals", 0, "width"), 10**400, "width must be a finite number > 0"),
     "width-negative": (("grasps", 0, "width"), -0.05, "width must be a finite number > 0"),
+    "roi-nan": (("proposals", 0, "roi_input_points"), [[0.0, float("nan"), 0.5]], "NaN"),
+    "roi-pairs": (("proposals", 0, "roi_input_points"), [[0.0, 0.5]], "[x, y, z] points"),
 }
 
 

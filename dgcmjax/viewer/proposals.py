@@ -129,6 +129,16 @@ def _number(value: Any, what: str, positive: bool = False) -> float:
     return x
 
 
+def _points(value: Any, what: str) -> np.ndarray:
+    """``value`` as (N, 3) finite camera-frame points (metres); N may be 0."""
+    points = np.asarray(value, dtype=np.float64)
+    if points.size and (points.ndim != 2 or points.shape[1] != 3):
+        raise ViewInputError(f"{what} must be a list of [x, y, z] points, got shape {points.shape}")
+    if not np.isfinite(points).all():
+        raise ViewInputError(f"{what} holds NaN or infinite coordinates")
+    return points.reshape(-1, 3)
+
+
 def _experience_id(value: Any, what: str) -> int:
     """``value`` as an experience id: an integer in 0..2**63 - 1 (a database row's id)."""
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_EXPERIENCE_ID:
@@ -247,7 +257,7 @@ def load_proposal_view(path: str | Path, stride: int = 3) -> ProposalView:
                 _number(p["score"], f"proposal {i}'s score"),
                 _number(p["descriptor_distance"], f"proposal {i}'s descriptor_distance"),
                 _experience_id(p["experience_id"], f"proposal {i}'s experience_id"),
-                np.asarray(p.get("roi_input_points", []), np.float64).reshape(-1, 3),
+                _points(p.get("roi_input_points", []), f"proposal {i}'s roi_input_points"),
             )
             for i, p in enumerate(data["proposals"])
         ]
