@@ -285,7 +285,25 @@ plan = device_pipeline.plan_views(config, ds, objects, mesh.devices.size)
 views = device_pipeline.put_views(config, ds, plan, 0, mesh)
 step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
 device = collectives(step.lower(state, views.arrays).compile())
-print("COLLECTIVES " + json.dumps({"host": host, "device": device}))
+# Batch norm on each device's rows: the averages are the step's only collectives, and the step's
+# loss and statistics are the means of what one device computes from each device's rows.
+local = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed, "device")
+local_counts = collectives(local.lower(state, views.arrays).compile())
+print("COLLECTIVES " + json.dumps({"host": host, "device": device, "local": local_counts}))
+rows = jax.device_get(device_pipeline.make_pipeline_fn(mesh, views, config.seed)(views.arrays, 0))
+params, stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
+new, metrics = local(state, views.arrays)
+halves = []
+for d in range(2):
+    half = {k: v[d * len(v) // 2 : (d + 1) * len(v) // 2] for k, v in rows.items()
+            if not k.endswith("_sources")}
+    loss, (_, new_stats) = jax.jit(train_step.loss_and_metrics, static_argnums=0)(
+        graphdef, params, stats, half)
+    halves.append((float(loss), new_stats))
+expected = (halves[0][0] + halves[1][0]) / 2
+assert abs(float(metrics["loss"]) - expected) <= 1e-5 * abs(expected), (metrics["loss"], expected)
+for got, a, b in zip(*(jax.tree.leaves(t) for t in (new["batch_stats"], halves[0][1], halves[1][1]))):
+    np.testing.assert_allclose(np.asarray(got), (np.asarray(a) + np.asarray(b)) / 2, rtol=1e-4, atol=1e-6)
 # Device d's rows come from device d's share of the objects (dealt round-robin).
 built = jax.device_get(device_pipeline.make_pipeline_fn(mesh, views, config.seed)(views.arrays, 3))
 samples = np.asarray(views.arrays["sample_index"]).reshape(-1)
@@ -302,7 +320,9 @@ print("ok")
 
 def test_the_step_holds_no_resharding_and_each_device_draws_from_its_share(smoke_data):
     """On 2 devices the compiled steps (batches from the host, or built on the devices) hold
-    all-reduces alone: no collective-permute or all-to-all moves rows between devices."""
+    all-reduces alone: no collective-permute or all-to-all moves rows between devices. With
+    ``batch_norm_stats = "device"`` the step is each device's update on its own rows, averaged:
+    its loss and new statistics are the means of those computed from each device's rows alone."""
     result = subprocess.run(
         [sys.executable, "-c", TWO_DEVICES, str(SMOKE), str(smoke_data)],
         capture_output=True,
@@ -317,6 +337,9 @@ def test_the_step_holds_no_resharding_and_each_device_draws_from_its_share(smoke
     for kind, ops in counts.items():
         assert ops.get("all-reduce", 0) > 0, (kind, ops)
         assert set(ops) == {"all-reduce"}, (kind, ops)
+    # Per-device statistics: the gradients', statistics' and metrics' means, at most one each
+    # (XLA's combiner may merge them), against one a batch-norm layer with global statistics.
+    assert counts["local"]["all-reduce"] <= 3 < counts["device"]["all-reduce"], counts
     assert result.stdout.strip().endswith("ok")
 
 

@@ -487,3 +487,10 @@ def test_a_dataset_made_from_another_data_config_is_refused_naming_the_field(smo
     with pytest.raises(DatasetError, match=r"fields: \['seed'\].*--config.data.dir"):
         ensure_dataset(other, smoke_data.parent)
     assert ensure_dataset(smoke(smoke_data), smoke_data.parent).root == smoke_data
+
+
+def test_an_unknown_batch_norm_mode_is_refused_before_any_data_is_made(tmp_path):
+    config = smoke(tmp_path / "data", "--config.batch_norm_stats=per-device")
+    with pytest.raises(TrainingError, match="batch_norm_stats = 'per-device' is not one of"):
+        train(config, tmp_path / "run", show_progress=False)
+    assert not (tmp_path / "data").exists()

@@ -56,4 +56,11 @@ def get_config() -> ml_collections.ConfigDict:
     # Over that budget the views go on the device in windows of objects, the next prefetched;
     # steps trained on one window before the next (dgcmjax.training.device_pipeline.ViewPlan).
     c.window_steps = 1000
+    # Batch norm's statistics in training: "global", of the whole batch over every device (one
+    # all-reduce a batch-norm layer, forward and backward; any device count trains alike), or
+    # "device", of each device's rows (the gradients, statistics and metrics averaged once a
+    # step, as pmap training without synchronised batch norm; the run depends on the device
+    # count). Across processes, where each all-reduce is a network round trip, "device" is the
+    # faster one.
+    c.batch_norm_stats = "global"
     return c

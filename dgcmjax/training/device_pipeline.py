@@ -231,16 +231,41 @@ def make_device_step(
     mesh: jax.sharding.Mesh,
     views: DeviceViews,
     seed: int,
+    stats: str = "global",
 ):
     """The jitted ``(state, views) -> (state, metrics)``: batch ``state["step"]`` built on the
-    devices, then :func:`dgcmjax.training.train_step` 's update; state donated."""
+    devices, then :func:`dgcmjax.training.train_step` 's update; state donated. ``stats`` as
+    :func:`dgcmjax.training.train_step.make_step`'s: with "device" each device builds its rows
+    and updates from them under one ``shard_map``, the averages its only collectives."""
     shares = views.num_shares
-    build = make_batch_fn(mesh, views.recipe, shares)
+    recipe = views.recipe
     replicated = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
+    seed_u32 = jnp.asarray(seed, jnp.uint32)
+
+    if stats == "device":
+
+        def per_device(state, arrays):
+            batch = _local_rows(arrays, seed_u32, state["step"], recipe, shares)
+            for key in SOURCES:
+                batch.pop(key)
+            return train_step._update(
+                graphdef, optimizer, state, batch, reduce=train_step.mean_over_devices
+            )
+
+        mapped = jax.shard_map(
+            per_device, mesh=mesh, in_specs=(P(), P("data")), out_specs=(P(), P()), check_vma=False
+        )
+        return xla_cpu.jit(
+            mapped,
+            in_shardings=(replicated, data),
+            out_shardings=(replicated, replicated),
+            donate_argnums=0,
+        )
+    build = make_batch_fn(mesh, recipe, shares)
 
     def step(state, arrays):
-        batch = build(arrays, jnp.asarray(seed, jnp.uint32), state["step"])
+        batch = build(arrays, seed_u32, state["step"])
         for key in SOURCES:
             batch.pop(key)
         return train_step._update(graphdef, optimizer, state, batch, groups=shares)

@@ -157,6 +157,7 @@ def train(
     workdir = Path(workdir).resolve()
     mesh = train_step.device_mesh(num_devices)
     train_step.check_batch_divides(config, mesh.devices.size)
+    stats = train_step.batch_norm_stats(config)
     train_step.check_workdir(workdir, config, processes.count)
     main = processes.is_main
     say = print if main else _silent
@@ -182,7 +183,7 @@ def train(
         )
     else:
         sampler, rows = host_sampler(config, ds, train_objects, processes)
-        host_step = train_step.make_step(graphdef, optimizer, mesh)
+        host_step = train_step.make_step(graphdef, optimizer, mesh, stats=stats)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     state = jax.device_put(state, replicated)
 
@@ -251,7 +252,7 @@ def train(
     if pipeline == "device":
         views = windows.views(start)
         device_step = device_pipeline.make_device_step(
-            graphdef, optimizer, mesh, views, config.seed
+            graphdef, optimizer, mesh, views, config.seed, stats
         )
         steps = ((k, None) for k in range(start, config.steps))
     else:

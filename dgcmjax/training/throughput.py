@@ -94,7 +94,9 @@ class TimedStep:
 
     def __init__(self, config, mesh: jax.sharding.Mesh, device_batches: list, cpu_tuned: bool):
         graphdef, _, state, optimizer = train_step.build(config)
-        self.step = train_step.make_step(graphdef, optimizer, mesh, cpu_tuned=cpu_tuned)
+        self.step = train_step.make_step(
+            graphdef, optimizer, mesh, cpu_tuned, train_step.batch_norm_stats(config)
+        )
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         self.state = jax.device_put(state, replicated)
         self.batches = device_batches
@@ -120,7 +122,7 @@ class TimedDeviceStep:
         self.views = device_pipeline.put_views(config, ds, plan, 0, mesh)
         graphdef, _, state, optimizer = train_step.build(config)
         self.step = device_pipeline.make_device_step(
-            graphdef, optimizer, mesh, self.views, config.seed
+            graphdef, optimizer, mesh, self.views, config.seed, train_step.batch_norm_stats(config)
         )
         replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
         self.state = jax.device_put(state, replicated)

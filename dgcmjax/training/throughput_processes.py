@@ -56,11 +56,15 @@ def worker(argv: list[str]) -> None:
     state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     if pipeline == "device":
         views = device_pipeline.put_views(config, ds, plan, 0, mesh)
-        step = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed)
+        step = device_pipeline.make_device_step(
+            graphdef, optimizer, mesh, views, config.seed, train_step.batch_norm_stats(config)
+        )
         inputs = [views.arrays] * (steps + 1)
     else:
         sampler, rows = host_sampler(config, ds, objects, processes)
-        step = train_step.make_step(graphdef, optimizer, mesh)
+        step = train_step.make_step(
+            graphdef, optimizer, mesh, stats=train_step.batch_norm_stats(config)
+        )
         inputs = [
             train_step.shard_batch(sampler.batch(s, *rows).arrays(), mesh) for s in range(steps + 1)
         ]

@@ -157,14 +157,40 @@ def _update(
     return new, metrics
 
 
+BATCH_NORM_STATS = ("global", "device")  # config.batch_norm_stats: see make_step
+
+
+def batch_norm_stats(config: ml_collections.ConfigDict) -> str:
+    """``config.batch_norm_stats`` checked ("global" where the field is absent).
+
+    Raises:
+        TrainingError: another value.
+    """
+    value = config.get("batch_norm_stats", ADDED_FIELDS["batch_norm_stats"])
+    if value not in BATCH_NORM_STATS:
+        raise TrainingError(
+            f"config.batch_norm_stats = {value!r} is not one of {', '.join(BATCH_NORM_STATS)}"
+        )
+    return value
+
+
 def make_step(
     graphdef: nnx.GraphDef,
     optimizer: optax.GradientTransformation,
     mesh: jax.sharding.Mesh,
     cpu_tuned: bool = True,
+    stats: str = "global",
 ):
     """The jitted data-parallel step ``(state, batch) -> (state, metrics)``; state donated.
-    ``cpu_tuned``: compiled with :mod:`dgcmjax.network.xla_cpu`'s options (else XLA's defaults)."""
+
+    ``stats``: "global", batch norm normalises with the whole batch's statistics (one
+    all-reduce a batch-norm layer, forward and backward; any device count computes the same
+    step), or "device", with each device's rows' (:func:`make_sharded_step`: the gradients,
+    statistics and metrics averaged once a step; the step depends on the device count).
+    ``cpu_tuned``: compiled with :mod:`dgcmjax.network.xla_cpu`'s options (else XLA's defaults).
+    """
+    if stats == "device":
+        return make_sharded_step(graphdef, optimizer, mesh, cpu_tuned)
     replicated = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
     return xla_cpu.jit(
@@ -176,8 +202,16 @@ def make_step(
     )
 
 
+def mean_over_devices(tree):
+    """``tree`` averaged over the ``data`` axis (inside ``shard_map``)."""
+    return jax.lax.pmean(tree, "data")
+
+
 def make_sharded_step(
-    graphdef: nnx.GraphDef, optimizer: optax.GradientTransformation, mesh: jax.sharding.Mesh
+    graphdef: nnx.GraphDef,
+    optimizer: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+    cpu_tuned: bool = True,
 ):
     """The same update per device under ``jax.shard_map``: each device computes its shard's
     gradients and ``lax.pmean`` averages them (and metrics and batch statistics) over ``data``.
@@ -186,15 +220,11 @@ def make_sharded_step(
     training without synchronised batch norm does; the jitted step (:func:`make_step`) uses the
     global batch's.
     """
-
-    def reduce(tree):
-        return jax.lax.pmean(tree, "data")
-
-    per_device = functools.partial(_update, graphdef, optimizer, reduce=reduce)
+    per_device = functools.partial(_update, graphdef, optimizer, reduce=mean_over_devices)
     mapped = jax.shard_map(
         per_device, mesh=mesh, in_specs=(P(), P("data")), out_specs=(P(), P()), check_vma=False
     )
-    return xla_cpu.jit(mapped, donate_argnums=0)
+    return xla_cpu.jit(mapped, cpu_tuned=cpu_tuned, donate_argnums=0)
 
 
 def device_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
@@ -255,6 +285,7 @@ ADDED_FIELDS = {
     "input_pipeline": "host",
     "device_dataset_bytes": 16 * 2**30,
     "window_steps": 1000,
+    "batch_norm_stats": "global",
 }
 
 
