@@ -513,6 +513,33 @@ def test_export_import_round_trip(db, tmp_path):
         other.import_file(exported)
 
 
+def test_outcomes_are_kept_through_export_and_import_and_validated(db, tmp_path):
+    """A failed group reads back failed (get_many, groups, summary), an export and its import
+    keep each group's outcome; an unknown outcome, or two in one group, stores nothing."""
+    rng = np.random.default_rng(14)
+    failed = random_group(rng)
+    for row in failed:
+        row.outcome = "failed"
+    db.add_group(random_group(rng))
+    db.add_group(failed)
+    assert [g.outcome for g in db.groups()] == ["succeeded", "failed"]
+    assert db.summary()["outcomes"] == {"succeeded": 1, "failed": 1}
+    for original, back in zip(failed, db.get_many([r.id for r in failed]), strict=True):
+        assert_same(original, back)
+    with ExperienceDB.create(tmp_path / "fresh", FINGERPRINT, D, S) as fresh:
+        assert fresh.import_file(db.export(tmp_path / "snapshot.sqlite")) == 2
+        assert [g.outcome for g in fresh.groups()] == ["succeeded", "failed"]
+        assert [r.outcome for r in fresh.get_many(fresh.groups()[1].ids)] == ["failed"] * 5
+        fresh.check()
+    for outcome, message in [("maybe", "outcome must be one of succeeded, failed"), (None, "")]:
+        rows = random_group(rng)
+        rows[0].outcome = "failed" if outcome is None else outcome
+        message = message or "outcome 'succeeded' differs from the first row's"
+        with pytest.raises(ExperienceDBError, match=message):
+            db.add_group(rows)
+    assert len(db.groups()) == 2
+
+
 def test_cli_list_export_import(db, tmp_path, capsys):
     rng = np.random.default_rng(13)
     db.add_group(random_group(rng, label="mug"))

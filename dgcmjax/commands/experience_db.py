@@ -66,20 +66,31 @@ def _list_text(db: ExperienceDB, groups: list[GroupInfo], summary: dict[str, Any
             shown(g.class_name or "-"),
             shown(g.object_id or "-"),
             shown(g.source),
+            g.outcome,
             ",".join(f"{r:g}" for r in g.rotations),
             f"{g.width:.4f}",
             _format_time(g.created),
         )
         for g in groups
     ]
-    header = ("group", "class", "object", "source", "rotations_deg", "width_m", "created")
+    header = (
+        "group",
+        "class",
+        "object",
+        "source",
+        "outcome",
+        "rotations_deg",
+        "width_m",
+        "created",
+    )
     totals = [
         (shown(name), str(c["groups"]), str(c["rows"])) for name, c in summary["classes"].items()
     ]
     totals.append(("total", str(summary["groups"]), str(summary["rows"])))
     sources = ", ".join(f"{shown(k)} {v}" for k, v in summary["sources"].items()) or "-"
+    outcomes = ", ".join(f"{k} {v}" for k, v in summary["outcomes"].items())
     parts = [head, "", _table(header, rows), "", _table(("class", "groups", "rows"), totals)]
-    return "\n".join([*parts, "", f"sources (groups): {sources}"])
+    return "\n".join([*parts, "", f"sources (groups): {sources}", f"outcomes (groups): {outcomes}"])
 
 
 def _cmd_list(args: argparse.Namespace) -> int:

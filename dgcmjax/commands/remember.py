@@ -2,6 +2,7 @@
 
     python -m dgcmjax.commands.remember [--model M] --db DIR --depth depth.png \\
         --mask mask.png --intrinsics fx,fy,cx,cy --grasp grasp.json [--class-name mug] [--mirror]
+        [--outcome failed]
 
 ``grasp.json``: ``{"T_cam_grasp": 4x4 (camera frame, OpenCV axes, metres; gripper z = approach,
 x = closing), "width": metres}``. The view is preprocessed as every input is, encoded, and stored
@@ -9,6 +10,8 @@ with its four in-plane-rotated duplicates in one transaction (``python -m
 dgcmjax.commands.experience_db list DIR`` shows it). ``--mirror`` stores the view mirrored left to
 right as a second group (source ``<source>:mirrored``): for an object with a plane of mirror
 symmetry, such as a mug through its handle, it is the same grasp seen at another pose.
+``--outcome failed`` stores a grasp that did not hold, as a negative experience: never transferred,
+it turns away proposals that repeat it (:mod:`dgcmjax.experience.failures`).
 """
 
 from __future__ import annotations
@@ -81,6 +84,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also store the view mirrored (objects with a plane of mirror symmetry)",
     )
+    parser.add_argument(
+        "--outcome",
+        choices=("succeeded", "failed"),
+        default="succeeded",
+        help="whether the grasp held (default) or failed (stored as a negative experience)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
 
     from dgcmjax.experience.database import ExperienceDB, ExperienceDBError, validate_group
@@ -106,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         cfg = model.config
         for rows in groups:
+            for row in rows:
+                row.outcome = args.outcome
             check_transferable(rows, args.grasp)
             validate_group(rows, cfg.crop_size, cfg.descriptor_dim)  # before a database is made
         fingerprint = model_fingerprint(args.model)
@@ -118,7 +129,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for name, group in zip(("group", "its mirrored group"), ids, strict=False):
-        print(f"stored {name} {group[0]} ({len(group)} rows with the rotated duplicates)")
+        print(
+            f"stored {name} {group[0]} ({len(group)} rows with the rotated duplicates, "
+            f"{args.outcome})"
+        )
     print(f"{total} rows in {args.db}")
     return 0
 

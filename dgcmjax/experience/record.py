@@ -71,6 +71,7 @@ class Experience:
     object_id: str | None = None
     class_name: str | None = None
     source: str = "annotation"
+    outcome: str = "succeeded"  # "failed": a grasp that did not hold (docs/design.md, failures)
     group: int | None = None
     id: int | None = None
 

@@ -8,7 +8,10 @@ A database is a directory holding ``experiences.sqlite`` (Python's stdlib ``sqli
 - ``experiences``: one row per :class:`~dgcmjax.experience.record.Experience`. Labels and scalars are
   columns; the descriptor is a raw little-endian float32 BLOB (so all N load in one query into an
   (N, D) matrix); the arrays (crops, ROI, poses, codes, skips, full image) are one
-  ``np.savez_compressed`` BLOB each, with the contract's dtypes (masks bool).
+  ``np.savez_compressed`` BLOB each, with the contract's dtypes (masks bool). A row's
+  ``outcome`` is "succeeded" or "failed" (a failed attempt kept as a negative experience,
+  :mod:`dgcmjax.experience.failures`); a schema 1 file, made before outcomes were kept, is
+  migrated when opened writable (every older row a success) and read so when opened read-only.
 
 Groups are added whole and removed whole (:meth:`ExperienceDB.remove_group`). A *group* is one
 grasp: the view as seen (``rotation_deg == 0``, first) and its rotated duplicates, written in one
@@ -33,6 +36,7 @@ from dgcmjax.experience.database.errors import ExperienceDBError
 from dgcmjax.experience.database.files import (
     BUSY_TIMEOUT_S,
     DB_FILE,
+    OUTCOMES,
     SCHEMA_VERSION,
     file_counts,
     file_meta,
@@ -44,6 +48,7 @@ from dgcmjax.experience.database.store import ExperienceDB, GroupInfo
 __all__ = [
     "BUSY_TIMEOUT_S",
     "DB_FILE",
+    "OUTCOMES",
     "SCHEMA_VERSION",
     "ExperienceDB",
     "ExperienceDBError",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from dgcmjax.experience.database.connection import Connection
 from dgcmjax.experience.database.errors import FIX_CORRUPT, ExperienceDBError, fix_rows
-from dgcmjax.experience.database.files import ROW_COLUMNS
+from dgcmjax.experience.database.files import row_columns
 from dgcmjax.experience.database.groups import by_group
 from dgcmjax.experience.database.rows import EncodedRow, decode_row, encode_group
 
@@ -36,7 +36,7 @@ class Audit(Connection):
                 )
             invalid: list[str] = []
             count = 0
-            records = conn.execute(f"SELECT {ROW_COLUMNS} FROM experiences ORDER BY id")
+            records = conn.execute(f"SELECT {row_columns(conn)} FROM experiences ORDER BY id")
             for group in by_group(records):
                 try:
                     checked_group(group, self.crop_size, self.descriptor_dim, self.path)
@@ -53,7 +53,7 @@ class Audit(Connection):
 
 
 def checked_group(records: list[tuple], crop_size: int, dim: int, path: Path) -> list[EncodedRow]:
-    """A stored group (``SELECT {ROW_COLUMNS}`` records of ``path``) decoded and validated as
+    """A stored group (``SELECT {row_columns}`` records of ``path``) decoded and validated as
     :meth:`ExperienceDB.add_group` validates a new one; ExperienceDBError naming the group."""
     group, size = records[0][1], records[0][2]
     if len(records) != size:

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from dgcmjax.experience.database.errors import FIX_CORRUPT, AlreadyExistsError, ExperienceDBError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the outcome column (1: every row a success)
+OUTCOMES = ("succeeded", "failed")  # a row's outcome: a grasp that held, or one that did not
 DB_FILE = "experiences.sqlite"
 BUSY_TIMEOUT_S = 30.0  # how long a writer waits for another writer's transaction
 
@@ -33,19 +34,53 @@ _SCHEMA = (
         source TEXT NOT NULL,
         created REAL NOT NULL,
         descriptor BLOB NOT NULL,
-        arrays BLOB NOT NULL
+        arrays BLOB NOT NULL,
+        outcome TEXT NOT NULL DEFAULT 'succeeded'
     )""",
     "CREATE INDEX experiences_group ON experiences (group_id)",
     "CREATE INDEX experiences_uid ON experiences (group_uid)",
 )
 STORED_COLUMNS = (
     "group_size, group_uid, rotation_deg, width, object_id, class_name, source, created, "
-    "descriptor, arrays"
+    "descriptor, arrays, outcome"
 )
-ROW_COLUMNS = f"id, group_id, {STORED_COLUMNS}"
 INSERT_ROW = (
-    f"INSERT INTO experiences (group_id, {STORED_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+    f"INSERT INTO experiences (group_id, {STORED_COLUMNS}) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
 )
+_ADD_OUTCOME = "ALTER TABLE experiences ADD COLUMN outcome TEXT NOT NULL DEFAULT 'succeeded'"
+
+
+def outcome_column(conn: sqlite3.Connection) -> str:
+    """The SQL of a row's outcome on ``conn``: its ``outcome`` column, or ``'succeeded'`` in a
+    schema 1 file (made before outcomes were kept, every row a success) opened read-only."""
+    names = {row[1] for row in conn.execute("PRAGMA table_info(experiences)")}
+    return "outcome" if "outcome" in names else "'succeeded'"
+
+
+def row_columns(conn: sqlite3.Connection) -> str:
+    """The columns of one decoded row (``decode_row``'s record) on ``conn``, of either schema."""
+    stored = STORED_COLUMNS.removesuffix("outcome")
+    return f"id, group_id, {stored}{outcome_column(conn)} AS outcome"
+
+
+def migrate(conn: sqlite3.Connection, path: Path) -> None:
+    """Bring a writable schema 1 file to :data:`SCHEMA_VERSION` in one transaction: the outcome
+    column added, every older row a success (its grasp was stored because it held)."""
+    with sqlite_errors(path):
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            version = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'")
+            if int(version.fetchone()[0]) == 1:
+                if outcome_column(conn) != "outcome":
+                    conn.execute(_ADD_OUTCOME)
+                conn.execute(
+                    "UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
+                )
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
 
 
 def explain(path: Path, error: sqlite3.Error) -> str:

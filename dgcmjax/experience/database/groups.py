@@ -20,6 +20,7 @@ class GroupInfo:
         source: where it came from ("annotation", "trial:<id>", ...).
         created: when it was stored (Unix seconds).
         uid: random hex id of the group, kept across export and import.
+        outcome: "succeeded" (a grasp that held, or an annotation) or "failed".
     """
 
     group: int
@@ -32,17 +33,18 @@ class GroupInfo:
     source: str
     created: float
     uid: str
+    outcome: str = "succeeded"
 
 
 def groups_from(records: list[tuple]) -> list[GroupInfo]:
     """GroupInfos from ``(group_id, group_size, group_uid, id, rotation_deg, width, object_id,
-    class_name, source, created)`` records in id order."""
+    class_name, source, created, outcome)`` records in id order."""
     rows: dict[int, list[tuple]] = {}
     for record in records:
         rows.setdefault(record[0], []).append(record)
     out = []
     for group, members in rows.items():
-        _, size, uid, _, _, width, object_id, class_name, source, created = members[0]
+        _, size, uid, _, _, width, object_id, class_name, source, created, outcome = members[0]
         out.append(
             GroupInfo(
                 group=group,
@@ -55,13 +57,14 @@ def groups_from(records: list[tuple]) -> list[GroupInfo]:
                 source=source,
                 created=created,
                 uid=uid,
+                outcome=outcome,
             )
         )
     return out
 
 
 def by_group(records: Iterator[tuple]) -> Iterator[list[tuple]]:
-    """Consecutive ``SELECT {ROW_COLUMNS}`` records (in id order) bundled by group id."""
+    """Consecutive ``SELECT {row_columns}`` records (in id order) bundled by group id."""
     current: list[tuple] = []
     for record in records:
         if current and record[1] != current[0][1]:

@@ -1,4 +1,8 @@
-"""The descriptors of an :class:`ExperienceDB` and its exact k-NN, kept in memory between calls."""
+"""The descriptors of an :class:`ExperienceDB` and its exact k-NN, kept in memory between calls.
+
+Retrieval for transfer (:meth:`Index.knn`) sees the rows that succeeded only: a failed attempt
+(outcome "failed") is never a grasp to carry over; :meth:`Index.knn_failures` searches those.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import numpy as np
 
 from dgcmjax.experience.database.connection import Connection
 from dgcmjax.experience.database.errors import FIX_CORRUPT, ExperienceDBError, fix_rows
+from dgcmjax.experience.database.files import outcome_column
 from dgcmjax.experience.knn import DescriptorIndex
 
 REMOVALS = "removed_groups"  # meta key: how many groups were ever removed (index reloads)
@@ -14,14 +19,18 @@ REMOVALS = "removed_groups"  # meta key: how many groups were ever removed (inde
 class Index(Connection):
     """:meth:`knn` on an in-memory index that loads only the rows committed since its last call."""
 
-    def descriptors(self) -> tuple[np.ndarray, np.ndarray]:
-        """(ids (N,) int64 ascending, descriptors (N, D) float32) of all rows."""
-        return self._descriptors_after(0)
+    def descriptors(self, outcome: str = "succeeded") -> tuple[np.ndarray, np.ndarray]:
+        """(ids (N,) int64 ascending, descriptors (N, D) float32) of the rows of ``outcome``."""
+        return self._descriptors_after(0, outcome)
 
-    def _descriptors_after(self, last_id: int) -> tuple[np.ndarray, np.ndarray]:
+    def _descriptors_after(
+        self, last_id: int, outcome: str = "succeeded"
+    ) -> tuple[np.ndarray, np.ndarray]:
         with self._read() as conn:
             records = conn.execute(
-                "SELECT id, descriptor FROM experiences WHERE id > ? ORDER BY id", (last_id,)
+                "SELECT id, descriptor FROM experiences "
+                f"WHERE id > ? AND {outcome_column(conn)} = ? ORDER BY id",
+                (last_id, outcome),
             ).fetchall()
         ids = np.fromiter((r[0] for r in records), dtype=np.int64, count=len(records))
         size = 4 * self.descriptor_dim
@@ -48,7 +57,8 @@ class Index(Connection):
         return ids, matrix
 
     def knn(self, query: np.ndarray, k: int = 10) -> tuple[np.ndarray, np.ndarray]:
-        """Exact k nearest rows by Euclidean descriptor distance (see DescriptorIndex.search).
+        """Exact k nearest successful rows by Euclidean descriptor distance (see
+        DescriptorIndex.search); failed rows are never returned (:meth:`knn_failures`).
 
         Args:
             query: (D,) or (Q, D) descriptors.
@@ -59,6 +69,12 @@ class Index(Connection):
             process up to this call are included.
         """
         return self._refreshed_index().search(query, k)
+
+    def knn_failures(self, query: np.ndarray, k: int = 10) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`knn` over the failed rows only (read afresh each call: failures are few);
+        (Q, 0) arrays when there are none."""
+        ids, matrix = self._descriptors_after(0, "failed")
+        return DescriptorIndex(matrix, ids, copy=False).search(query, k)
 
     def _refreshed_index(self) -> DescriptorIndex:
         """The in-memory index, loading only the rows added since the last call (all of them
@@ -77,5 +93,6 @@ class Index(Connection):
                 self._index = DescriptorIndex(matrix, ids, copy=False)
             else:
                 self._index.append(matrix, ids)
-            self._indexed_to = int(ids[-1]) if len(ids) else self._indexed_to
+            # past the failed rows too (never indexed), and what was loaded (committed since)
+            self._indexed_to = max(top, int(ids[-1]) if len(ids) else 0)
         return self._index

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from dgcmjax.experience.database.connection import Connection
-from dgcmjax.experience.database.files import ROW_COLUMNS
+from dgcmjax.experience.database.files import OUTCOMES, outcome_column, row_columns
 from dgcmjax.experience.database.groups import GroupInfo, groups_from
 from dgcmjax.experience.database.rows import decode_row
 from dgcmjax.experience.record import Experience
@@ -25,6 +25,14 @@ class Reads(Connection):
         with self._read() as conn:
             return conn.execute("SELECT count(*) FROM experiences").fetchone()[0]
 
+    def count(self, outcome: str) -> int:
+        """Number of rows of this ``outcome`` (one of ``OUTCOMES``)."""
+        if outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
+        with self._read() as conn:
+            query = f"SELECT count(*) FROM experiences WHERE {outcome_column(conn)} = ?"
+            return conn.execute(query, (outcome,)).fetchone()[0]
+
     def get(self, row_id: int) -> Experience:
         """The row with this id (KeyError if there is none)."""
         return self.get_many([row_id])[0]
@@ -35,11 +43,12 @@ class Reads(Connection):
         unique = sorted(set(wanted))
         found: dict[int, tuple] = {}
         with self._read() as conn:
+            columns = row_columns(conn)
             for start in range(0, len(unique), _SQL_CHUNK):
                 chunk = unique[start : start + _SQL_CHUNK]
                 marks = ",".join("?" * len(chunk))
                 for record in conn.execute(
-                    f"SELECT {ROW_COLUMNS} FROM experiences WHERE id IN ({marks})", chunk
+                    f"SELECT {columns} FROM experiences WHERE id IN ({marks})", chunk
                 ):
                     found[record[0]] = record
         missing = [i for i in unique if i not in found]
@@ -52,13 +61,13 @@ class Reads(Connection):
         with self._read() as conn:
             records = conn.execute(
                 "SELECT group_id, group_size, group_uid, id, rotation_deg, width, object_id, "
-                "class_name, source, created FROM experiences ORDER BY id"
+                f"class_name, source, created, {outcome_column(conn)} FROM experiences ORDER BY id"
             ).fetchall()
         return groups_from(records)
 
     def summary(self, groups: list[GroupInfo] | None = None) -> dict[str, Any]:
         """Totals of ``groups`` (default: all): rows, groups, per class ``{"groups", "rows"}``,
-        groups per source kind.
+        groups per source kind, groups per outcome.
 
         A source's kind is its text before the first ':' ("trial:17" counts as "trial");
         unlabelled groups count under "(unlabelled)".
@@ -66,7 +75,9 @@ class Reads(Connection):
         groups = self.groups() if groups is None else groups
         classes: dict[str, dict[str, int]] = {}
         sources: dict[str, int] = {}
+        outcomes = dict.fromkeys(OUTCOMES, 0)
         for g in groups:
+            outcomes[g.outcome] = outcomes.get(g.outcome, 0) + 1
             entry = classes.setdefault(g.class_name or _UNLABELLED, {"groups": 0, "rows": 0})
             entry["groups"] += 1
             entry["rows"] += len(g.ids)
@@ -83,4 +94,5 @@ class Reads(Connection):
             "rows": sum(len(g.ids) for g in groups),
             "classes": dict(sorted(classes.items())),
             "sources": dict(sorted(sources.items())),
+            "outcomes": outcomes,
         }

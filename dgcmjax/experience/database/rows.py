@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from dgcmjax.experience.database.errors import FIX_CORRUPT, ExperienceDBError, fix_rows
+from dgcmjax.experience.database.files import OUTCOMES
 from dgcmjax.experience.record import Experience
 from render.gripper import MAX_GRASP_WIDTH
 
@@ -29,6 +30,7 @@ class EncodedRow(NamedTuple):
     source: str
     descriptor: bytes
     arrays: bytes
+    outcome: str
 
 
 def _array_specs(crop_size: int, dim: int) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -169,6 +171,10 @@ def _checked_scalars(row: Experience, first: Experience) -> tuple[float, float]:
             _check_label(name, value)
         if value != getattr(first, name):
             raise ValueError(f"{name} {value!r} differs from the first row's (one grasp)")
+    if row.outcome not in OUTCOMES:
+        raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {row.outcome!r}")
+    if row.outcome != first.outcome:
+        raise ValueError(f"outcome {row.outcome!r} differs from the first row's (one grasp)")
     return rotation, width
 
 
@@ -207,6 +213,7 @@ def _encode_row(
         row.source,
         descriptor,
         _encode_arrays(arrays, n_skips),
+        row.outcome,
     )
 
 
@@ -240,8 +247,8 @@ def validate_group(rows: Sequence[Experience], crop_size: int, descriptor_dim: i
 
 
 def decode_row(record: tuple, dim: int, path: Path) -> Experience:
-    """An Experience from one ``SELECT {ROW_COLUMNS}`` record of ``path`` (id and group set)."""
-    row_id, group, _, _, rotation, width, object_id, class_name, source, _, desc, blob = record
+    """An Experience from one ``SELECT {row_columns}`` record of ``path`` (id and group set)."""
+    row_id, group, _, _, rotation, width, object_id, class_name, source, _, desc, blob = record[:12]
     fix = f"{fix_rows(f'group {group}')}, or {FIX_CORRUPT}"
     if not isinstance(desc, bytes) or len(desc) != 4 * dim:
         size = len(desc) if isinstance(desc, bytes) else type(desc).__name__
@@ -263,6 +270,7 @@ def decode_row(record: tuple, dim: int, path: Path) -> Experience:
             object_id=object_id,
             class_name=class_name,
             source=source,
+            outcome=record[12],
             group=int(group),
             id=int(row_id),
         )

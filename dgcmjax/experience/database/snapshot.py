@@ -11,13 +11,13 @@ from pathlib import Path
 from dgcmjax.experience.database.audit import checked_group
 from dgcmjax.experience.database.errors import ExperienceDBError
 from dgcmjax.experience.database.files import (
-    ROW_COLUMNS,
     connect,
     db_file,
     explain,
     file_meta,
     fsync_path,
     remove_files,
+    row_columns,
     sqlite_errors,
 )
 from dgcmjax.experience.database.groups import by_group
@@ -79,7 +79,9 @@ class Snapshots(Writes):
                 have = {
                     uid for (uid,) in conn.execute("SELECT DISTINCT group_uid FROM experiences")
                 }
-                groups = source.execute(f"SELECT {ROW_COLUMNS} FROM experiences ORDER BY id")
+                groups = source.execute(
+                    f"SELECT {row_columns(source)} FROM experiences ORDER BY id"
+                )
                 return sum(
                     self._import_group(conn, g, path)
                     for g in by_group(groups)
@@ -100,7 +102,7 @@ class Snapshots(Writes):
             )
 
     def _import_group(self, conn: sqlite3.Connection, records: list[tuple], path: Path) -> int:
-        """Validate and insert one group of the file ``path`` (``SELECT {ROW_COLUMNS}`` records)."""
+        """Validate and insert one group of the file ``path`` (``SELECT {row_columns}`` records)."""
         uid, created = records[0][3], records[0][9]
         try:
             rows = checked_group(records, self.crop_size, self.descriptor_dim, path)

@@ -17,6 +17,7 @@ from dgcmjax.experience.database.files import (
     connect,
     db_file,
     initialise,
+    migrate,
     publish,
     read_meta,
     remove_files,
@@ -111,7 +112,8 @@ class ExperienceDB(Snapshots, Reads, Index, Audit):
             model_fingerprint: when given, it must equal the database's (ExperienceDBError
                 otherwise, naming both).
             readonly: open without write access (add_group, import_file and remove_group then
-                refuse). A database this process cannot write (:func:`writable`: a read-only
+                refuse). A writable file of an older schema is migrated on opening (schema 1,
+                without outcomes: every row a success). A database this process cannot write (:func:`writable`: a read-only
                 medium, a directory or file without write permission) opens read-only whatever
                 is asked.
         """
@@ -123,6 +125,9 @@ class ExperienceDB(Snapshots, Reads, Index, Audit):
             meta = read_meta(conn, path)
             check_schema(meta, path)
             check_fingerprint(meta, path, model_fingerprint)
+            if int(meta["schema_version"]) < SCHEMA_VERSION and not readonly:
+                migrate(conn, path)  # (read-only, a schema 1 file reads as all successes)
+                meta = read_meta(conn, path)
         except BaseException:
             conn.close()
             raise
