@@ -47,6 +47,10 @@ def get_config() -> ml_collections.ConfigDict:
     c.incremental_baseline = "antipodal,heightmap"
     # Descriptor distance (unitless): use DGCM-Net once the nearest feature distance is below this
     c.switch_distance = 0.9
+    # bool: store each failed attempt as a negative experience and try the candidates that repeat
+    # a stored failure last (dgcmjax.experience.failures; within 1.5 cm and 20 degrees of one
+    # carried onto the view from a failed view nearer than switch_distance).
+    c.learn_from_failures = False
     # Semantic grasping (evaluate.py semantic): handle grasps of the target mugs, other mugs'
     # as experience; 3 mugs x 16 queries = 48 handle-visible queries. About 70 % of views show
     # the handle, with ideal depth or through the sensor model (40 views suffice); a sensor that

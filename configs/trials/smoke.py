@@ -20,4 +20,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.experience_trials = 0  # baseline trials per experience instance
     c.incremental_objects = "jar"  # comma-separated class names
     c.incremental_attempts = 3  # attempts an object at least
+    # bool: store failed attempts and try their repeats last (paper.py's default; the smoke
+    # incremental test counts the stored groups as successes)
+    c.learn_from_failures = False
     return c

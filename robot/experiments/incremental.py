@@ -1,7 +1,9 @@
 """Incremental learning: objects of classes absent from the database; the baseline until the
 nearest feature distance drops below a threshold, then DGCM-Net (the baseline again for the
 attempt after a DGCM-Net failure); every success is stored; at least
-``incremental_attempts`` attempts, and on until ten follow the second success."""
+``incremental_attempts`` attempts, and on until ten follow the second success. With
+``learn_from_failures`` every failed attempt is stored too, as a negative experience, and the
+candidates that repeat a stored failure are tried last (:mod:`robot.failure_aware`)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from tqdm import tqdm
 
 from robot.experiments.plots import plot_incremental
 from robot.experiments.prior_experience import (
+    failure_recorder,
     open_or_create_database,
     prior_experience,
     success_recorder,
@@ -29,7 +32,7 @@ from robot.experiments.records import (
 from robot.experiments.trials import trial_seed
 from robot.methods import make_method
 from robot.scene import Scene
-from robot.trial import run_trial
+from robot.trial import TrialRecord, run_trial
 
 RATE_WINDOW = 10  # the target: success over the ten attempts after the second success
 
@@ -54,9 +57,28 @@ def attempts_needed(successes: Sequence[bool], minimum: int, window: int = RATE_
     return min(max(minimum, hits[1] + 1 + window), minimum + window)
 
 
+def attempts_to_first_success(successes: Sequence[bool]) -> int:
+    """1 + the index of the first success; an object never grasped counts its attempts + 1 (a
+    lower bound on what it would need)."""
+    return next((k + 1 for k, s in enumerate(successes) if s), len(successes) + 1)
+
+
+def store_failure(method, record: TrialRecord, recorder) -> bool:
+    """Store a failed attempt whose grasp was executed (``record.T_world_grasp``, world frame)
+    through ``recorder(observation, T_cam_grasp, width) -> stored``, in the camera frame of what ``method``
+    (a :class:`robot.failure_aware.FailureAware`) last saw; whether it was stored."""
+    executed = record.T_world_grasp is not None and record.reason != "error"
+    if record.success or not executed or method.last_T_world_camera is None:
+        return False
+    T_cam = np.linalg.inv(method.last_T_world_camera) @ np.asarray(record.T_world_grasp)
+    return bool(recorder(method.last_observation, T_cam, float(record.width)))
+
+
 def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Path) -> dict:
     """The incremental experiment (see the module docstring); returns the JSON summary."""
+    from dgcmjax.experience.failures import FailureMemory
     from dgcmjax.network.loading import load_model, model_fingerprint
+    from robot.failure_aware import FailureAware
     from robot.methods import DgcmMethod, IncrementalMethod
 
     out = Path(out)
@@ -65,7 +87,12 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
     base = prior_experience(config, model, model_path, out)
     snapshot = base.export(out / "incremental" / "prior.sqlite")
     base.close()
-    summary: dict = {"switch_distance": config.switch_distance, "objects": {}}
+    learn = bool(config.learn_from_failures)
+    summary: dict = {
+        "switch_distance": config.switch_distance,
+        "learn_from_failures": learn,
+        "objects": {},
+    }
     targets = protocol_objects(
         config.incremental_objects, config.incremental_instances, config.library_seed
     )
@@ -79,8 +106,12 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         method = IncrementalMethod(
             DgcmMethod(model, db, transfer_settings(config)), baseline, config.switch_distance
         )
-
         scene = Scene(obj)
+        if learn:  # failures: neighbours as near as the switch to DGCM-Net asks of successes
+            memory = FailureMemory(
+                model, db, max_distance=config.switch_distance, settings=transfer_settings(config)
+            )
+            method = FailureAware(method, memory, camera_pose=scene.T_world_camera)
         successes: list[bool] = []
         progress = tqdm(desc=obj.object_id, unit="try", total=config.incremental_attempts)
         while len(successes) < (needed := attempts_needed(successes, config.incremental_attempts)):
@@ -104,7 +135,12 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
                 max_candidates=config.max_candidates,
                 on_success=success_recorder(db, model, obj, trial_id),
             )
-            log.append(record)
+            extra = {}
+            if learn:
+                recorder = failure_recorder(db, model, obj, trial_id)
+                extra["failure_stored"] = store_failure(method, record, recorder)
+                extra["rejected"] = method.last_rejected
+            log.append(record, extra)
             method.record_outcome(record.proposer, bool(record.success))
             successes.append(bool(record.success))
             progress.update()
@@ -118,11 +154,20 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
             "nearest_distance": [r["nearest_distance"] for r in rows],
             "proposer": [r["proposer"] for r in rows],
             "rate_after_second_success": second_success_rate(successes),
+            "attempts_to_first_success": attempts_to_first_success(successes),
             "failures": dict(Counter(r["reason"] for r in rows if not r["success"])),
+            "failures_stored": sum(bool(r.get("failure_stored")) for r in rows),
+            "candidates_demoted": sum(r.get("rejected", 0) for r in rows),
         }
     rates = [o["rate_after_second_success"] for o in summary["objects"].values()]
     known = [r for r in rates if r is not None]
     summary["mean_rate_after_second_success"] = float(np.mean(known)) if known else None
+    objects = summary["objects"].values()
+    firsts = [o["attempts_to_first_success"] for o in objects]
+    attempts = [s for o in objects for s in o["success"]]
+    summary["mean_attempts_to_first_success"] = float(np.mean(firsts)) if firsts else None
+    summary["success_rate"] = float(np.mean(attempts)) if attempts else None
+    summary["attempts"] = len(attempts)
     plot_incremental(summary, out / "incremental.png")
     summary["plot"] = str(out / "incremental.png")
     return summary

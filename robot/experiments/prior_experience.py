@@ -82,8 +82,11 @@ def annotated_view(
     return AnnotatedView(observation, T_cam, grasp.width, scene.obj.object_id, scene.obj.class_name)
 
 
-def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
-    """Add an annotated (or successful) view to an experience database with its duplicates;
+def store_view(
+    db, model, view: AnnotatedView, source: str, outcome: str = "succeeded"
+) -> list[int]:
+    """Add an annotated (or successful, or with ``outcome`` "failed" a failed) view to an
+    experience database with its duplicates;
     its ids, or none when the view as seen has fewer object pixels between the fingers than a
     transfer needs (:data:`dgcmjax.experience.transfer.MIN_ROI_POINTS`, the bound
     ``dgcmjax.commands.remember`` refuses below): such a grasp could never be proposed."""
@@ -102,6 +105,8 @@ def store_view(db, model, view: AnnotatedView, source: str) -> list[int]:
         class_name=view.class_name,
         source=source,
     )
+    for row in rows:
+        row.outcome = outcome
     if int(rows[0].roi.sum()) < MIN_ROI_POINTS:
         return []
     return db.add_group(rows)
@@ -221,6 +226,18 @@ def success_recorder(db, model, obj: ObjectModel, trial_id: str):
     def remember(observation: Observation, T_cam_grasp: np.ndarray, width: float) -> None:
         view = AnnotatedView(observation, T_cam_grasp, width, obj.object_id, obj.class_name)
         store_view(db, model, view, source=f"trial:{trial_id}")
+
+    return remember
+
+
+def failure_recorder(db, model, obj: ObjectModel, trial_id: str):
+    """A callback ``(observation, T_cam_grasp, width) -> stored`` that stores a failed attempt's
+    executed grasp (camera frame of the observation, metres) as a negative experience (not when
+    too few object pixels lie between its fingers for a transfer, as :func:`store_view`)."""
+
+    def remember(observation: Observation, T_cam_grasp: np.ndarray, width: float) -> bool:
+        view = AnnotatedView(observation, T_cam_grasp, width, obj.object_id, obj.class_name)
+        return bool(store_view(db, model, view, source=f"trial:{trial_id}", outcome="failed"))
 
     return remember
 

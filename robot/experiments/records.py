@@ -84,6 +84,7 @@ INCREMENTAL_FIELDS = (
     "incremental_instances",
     "incremental_baseline",
     "switch_distance",
+    "learn_from_failures",
 )
 #: The config fields the prior experience database (``OUT/experiences``) is built from.
 PRIOR_FIELDS = (
