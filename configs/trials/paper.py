@@ -48,8 +48,8 @@ def get_config() -> ml_collections.ConfigDict:
     # Descriptor distance (unitless): use DGCM-Net once the nearest feature distance is below this
     c.switch_distance = 0.9
     # bool: store each failed attempt as a negative experience and try the candidates that repeat
-    # a stored failure last (dgcmjax.experience.failures; within 1.5 cm and 20 degrees of one
-    # carried onto the view from a failed view nearer than switch_distance).
+    # a stored failure last (dgcmjax.experience.failures: within 1.5 cm and 20 degrees of one
+    # carried onto the view from a failed view within descriptor distance 0.9).
     c.learn_from_failures = False
     # Semantic grasping (evaluate.py semantic): handle grasps of the target mugs, other mugs'
     # as experience; 3 mugs x 16 queries = 48 handle-visible queries. About 70 % of views show

@@ -31,7 +31,9 @@ from dgcmjax.experience.transfer import DEFAULT_SETTINGS, GraspProposal, Transfe
 MATCH_DISTANCE_M = 0.015  # a candidate this near a carried failure's origin ...
 MATCH_ANGLE_DEG = 20.0  # ... and turned this little from it (fingers swapped alike) repeats it
 FAILURE_K = NEAREST_K  # failed views searched per query, as the proposer searches successes
-FAILURE_DISTANCE = 0.9  # descriptor distance within which a failed view is the query's neighbour
+# Descriptor distance within which a failed view is the query's neighbour: the incremental
+# protocol's switch to DGCM-Net (configs/trials/paper.py), as near as a success must be to be used.
+FAILURE_DISTANCE = 0.9
 
 
 def matches(

@@ -107,10 +107,8 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
             DgcmMethod(model, db, transfer_settings(config)), baseline, config.switch_distance
         )
         scene = Scene(obj)
-        if learn:  # failures: neighbours as near as the switch to DGCM-Net asks of successes
-            memory = FailureMemory(
-                model, db, max_distance=config.switch_distance, settings=transfer_settings(config)
-            )
+        if learn:
+            memory = FailureMemory(model, db, settings=transfer_settings(config))
             method = FailureAware(method, memory, camera_pose=scene.T_world_camera)
         successes: list[bool] = []
         progress = tqdm(desc=obj.object_id, unit="try", total=config.incremental_attempts)
