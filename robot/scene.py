@@ -24,7 +24,7 @@ import numpy as np
 
 from render.mjdepth import OffscreenRenderer, mujoco
 from render.objects import ObjectModel
-from robot.hsr import HEAD_CAMERA_K, HEAD_CAMERA_SIZE, HSR
+from robot.hsr import HEAD_CAMERA_K, HEAD_CAMERA_SIZE, HSR, HSRLayout
 from robot.scene_spec import (
     COLLISION_GROUP,
     SCENE_XML,
@@ -87,10 +87,7 @@ class Scene:
     def __init__(self, obj: ObjectModel, seed: int = 0, config: SceneConfig | None = None) -> None:
         self.obj = obj
         self.config = config or SceneConfig()
-        spec, layout = build_scene_spec(obj, self.config)
-        self.model = spec.compile()
-        self.data = mujoco.MjData(self.model)
-        self.hsr = HSR(self.model, layout)
+        self._compile(*build_scene_spec(obj, self.config))
         m = self.model
         self.object_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
         # The object's colliding geoms (its convex parts; the visual mesh does not collide).
@@ -100,6 +97,18 @@ class Scene:
         joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
         self.object_qpos_adr = int(m.jnt_qposadr[joint])
         self.object_dof_adr = int(m.jnt_dofadr[joint])
+        # Vertices of the collision hull in the object frame: the object's lowest point.
+        self._hull = np.asarray(obj.mesh.convex_hull.vertices, dtype=np.float64)
+        self.seed = int(seed)
+        self.rest_pose = np.eye(4)
+        self.reset(seed)
+
+    def _compile(self, spec: mujoco.MjSpec, layout: HSRLayout) -> None:
+        """Compile ``spec``; resolve the robot, table and cameras; find the home posture."""
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.hsr = HSR(self.model, layout)
+        m = self.model
         self.table_geoms = np.array(
             [
                 mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
@@ -110,15 +119,10 @@ class Scene:
         self.external_camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "external")
         self.K = HEAD_CAMERA_K.copy()
         self.table_top_z = float(self.config.table_height)
-        # Vertices of the collision hull in the object frame: the object's lowest point.
-        self._hull = np.asarray(obj.mesh.convex_hull.vertices, dtype=np.float64)
         self._scratch = mujoco.MjData(m)  # for rendering and queries; never the physics state
         self._renderer: OffscreenRenderer | None = None
         self._external: dict[tuple[int, int], mujoco.Renderer] = {}
         self.home_qpos, self.home_ctrl = self._home_posture()
-        self.seed = int(seed)
-        self.rest_pose = np.eye(4)
-        self.reset(seed)
 
     # -- posture -------------------------------------------------------------------------------
     def _home_posture(self) -> tuple[np.ndarray, np.ndarray]:
@@ -262,15 +266,22 @@ class Scene:
         mujoco.mj_step(self.model, self.data, n)
 
     # -- state queries -------------------------------------------------------------------------
-    def object_pose(self) -> np.ndarray:
-        """(4, 4) ``T_world_obj`` of the object's canonical frame now."""
+    def object_sets(self) -> list[tuple[int, np.ndarray]]:
+        """(index, colliding geoms) of every object in the scene: here the one, index 0
+        (``robot.clutter``'s scenes hold several)."""
+        return [(0, self.object_geoms)]
+
+    def object_pose(self, index: int | None = None) -> np.ndarray:
+        """(4, 4) ``T_world_obj`` of the object's canonical frame now (``index``: which object;
+        a trial scene holds one, None or 0)."""
         T = np.eye(4)
         T[:3, :3] = self.data.xmat[self.object_body].reshape(3, 3)
         T[:3, 3] = self.data.xpos[self.object_body]
         return T
 
-    def object_height_above_table(self) -> float:
-        """Height in metres of the object's lowest (collision hull) point above the table top."""
+    def object_height_above_table(self, index: int | None = None) -> float:
+        """Height in metres of the object's lowest (collision hull) point above the table top
+        (``index`` as ``object_pose``)."""
         T = self.object_pose()
         return float(np.min(self._hull @ T[2, :3]) + T[2, 3] - self.table_top_z)
 

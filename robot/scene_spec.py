@@ -3,7 +3,8 @@
 The fixed part is MJCF, ``robot/xmls/scene.xml`` (options, lights, floor, table, external camera;
 it includes the robot's ``hsr.xml``), written at the default ``SceneConfig``.
 ``build_scene_spec`` loads it, writes the config fields that differ from those defaults into it
-(``apply_config``), and adds the per-trial object in code.
+(``apply_config``), and adds the per-trial object in code (``build_objects_spec``: several, for
+clutter scenes).
 
 World frame: z up, the floor at z = 0; the robot's home base at the origin facing +x; the table's
 near edge ``SceneConfig.base_clearance`` (0.30 m) beyond the base's edge, its centre on the x axis
@@ -21,6 +22,7 @@ Units: metres, kilograms, seconds, radians (docs/design.md section 2).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -177,8 +179,44 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
     spec.modelname = f"hsr_table_{obj.object_id}"
     apply_config(spec, config)
+    add_object(spec, obj, config, "object")
+    return spec, HSRLayout()
 
-    mesh = spec.add_mesh(name="object_mesh")
+
+def build_objects_spec(
+    objects: Sequence[ObjectModel], config: SceneConfig
+) -> tuple[mujoco.MjSpec, HSRLayout]:
+    """As :func:`build_scene_spec` with several objects: bodies ``object_<k>`` (free joints
+    ``object_<k>_free``), the k-th of ``objects``, each in a colour of its own."""
+    spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    spec.modelname = f"hsr_table_{len(objects)}_objects"
+    apply_config(spec, config)
+    for k, obj in enumerate(objects):
+        add_object(spec, obj, config, f"object_{k}", _COLOURS[k % len(_COLOURS)])
+    return spec, HSRLayout()
+
+
+_COLOURS = (
+    (0.2, 0.45, 0.8, 1.0),
+    (0.85, 0.55, 0.15, 1.0),
+    (0.3, 0.65, 0.3, 1.0),
+    (0.7, 0.3, 0.6, 1.0),
+    (0.8, 0.8, 0.25, 1.0),
+    (0.35, 0.7, 0.75, 1.0),
+)
+
+
+def add_object(
+    spec: mujoco.MjSpec,
+    obj: ObjectModel,
+    config: SceneConfig,
+    name: str,
+    rgba: Sequence[float] = _COLOURS[0],
+) -> None:
+    """Add ``obj`` to ``spec`` as body ``name`` with free joint ``<name>_free`` (frame at the
+    canonical object frame), its visual mesh ``name`` and collision parts
+    ``<name>_collision_<k>``; it starts 1 m above the table centre."""
+    mesh = spec.add_mesh(name=f"{name}_mesh")
     mesh.uservert = np.asarray(obj.mesh.vertices, dtype=np.float64).ravel().tolist()
     mesh.userface = np.asarray(obj.mesh.faces, dtype=np.int64).ravel().tolist()
     mesh.inertia = (
@@ -186,14 +224,14 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
         if obj.mesh.is_watertight
         else mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
     )
-    body = spec.worldbody.add_body(name="object", pos=[float(config.table_center[0]), 0.0, 1.0])
-    body.add_freejoint(name="object_free")
+    body = spec.worldbody.add_body(name=name, pos=[float(config.table_center[0]), 0.0, 1.0])
+    body.add_freejoint(name=f"{name}_free")
     # The visual mesh carries the mass and the exact inertia; it is seen, never collided.
     visual = body.add_geom(
-        name="object",
+        name=name,
         type=mujoco.mjtGeom.mjGEOM_MESH,
-        meshname="object_mesh",
-        rgba=[0.2, 0.45, 0.8, 1],
+        meshname=f"{name}_mesh",
+        rgba=list(rgba),
     )
     visual.contype, visual.conaffinity = 0, 0
     visual.mass = object_mass(obj, config.density, config.max_mass)
@@ -201,14 +239,14 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
     # sliding, torsional and rolling friction (condim 6): rounded objects stop rolling as real
     # ones do.
     for k, (vertices, faces) in enumerate(collision_parts(obj.mesh)):
-        part_mesh = spec.add_mesh(name=f"object_part_{k}")
+        part_mesh = spec.add_mesh(name=f"{name}_part_{k}")
         part_mesh.uservert = vertices.ravel().tolist()
         part_mesh.userface = faces.ravel().tolist()
         part_mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
         geom = body.add_geom(
-            name=f"object_collision_{k}",
+            name=f"{name}_collision_{k}",
             type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=f"object_part_{k}",
+            meshname=f"{name}_part_{k}",
             group=COLLISION_GROUP,
             rgba=[0.9, 0.3, 0.3, 0.5],
         )
@@ -216,4 +254,3 @@ def build_scene_spec(obj: ObjectModel, config: SceneConfig) -> tuple[mujoco.MjSp
         geom.mass = 0.0
         geom.condim = 6
         geom.friction = [config.friction, config.torsional_friction, config.rolling_friction]
-    return spec, HSRLayout()

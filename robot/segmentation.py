@@ -21,7 +21,8 @@ Steps of :func:`segment_object`:
    is the **largest** cluster (``pick='largest'``, the default: the paper's scenes hold one object,
    and small clusters are table clutter or depth noise) or the cluster whose centroid projects
    nearest the image centre (``pick='centre'``: the head looks at the object), among clusters of
-   at least ``min_object_points`` points.
+   at least ``min_object_points`` points. :func:`segment_clusters` keeps every such cluster (a
+   scene of several objects; objects that touch are one cluster).
 
 The mask is full resolution. Points within ``min_height`` (6 mm) of the table are never in it:
 the object's bottom 6 mm are lost to the contact band. 6 mm is about four standard deviations
@@ -36,7 +37,9 @@ is the camera's distance from the plane and ``n . p + d`` a point's height above
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -278,6 +281,103 @@ def _check_inputs(depth: np.ndarray, K: np.ndarray, pick: str) -> tuple[np.ndarr
     return depth, K
 
 
+@dataclass(frozen=True)
+class TableView:
+    """The table found in a depth image (camera frame, metres).
+
+    Attributes:
+        valid: (H, W) bool pixels of valid depth. points: (N, 3) their points, row-major.
+        plane: (4,) the table plane. table_inliers: pixels within the inlier distance of it.
+        planes_found: planes RANSAC extracted. above: (N,) bool candidates above the table.
+    """
+
+    valid: np.ndarray
+    points: np.ndarray
+    plane: np.ndarray
+    table_inliers: int
+    planes_found: int
+    above: np.ndarray
+
+    def segmentation(self, chosen: np.ndarray, sizes: tuple[int, ...]) -> Segmentation:
+        """The :class:`Segmentation` of the candidates ``chosen`` ((C,) bool over the ``above``
+        points, C = ``above.sum()``) with the clusters' ``sizes``."""
+        object_points = np.zeros(len(self.points), dtype=bool)
+        object_points[np.flatnonzero(self.above)[chosen]] = True
+        mask = np.zeros(self.valid.shape, dtype=bool)
+        mask[self.valid] = object_points
+        return Segmentation(
+            mask=mask,
+            plane=self.plane,
+            points=self.points[object_points],
+            table_inliers=self.table_inliers,
+            planes_found=self.planes_found,
+            candidates=int(self.above.sum()),
+            cluster_sizes=sizes,
+        )
+
+
+def find_table(
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    rng_seed: int,
+    min_depth: float,
+    max_depth: float,
+    up: tuple[float, float, float],
+    max_tilt_deg: float,
+    ransac_stride: int,
+    plane_threshold: float,
+    ransac_iterations: int,
+    max_planes: int,
+    min_plane_fraction: float,
+    min_height: float,
+    max_height: float,
+    hull_margin: float,
+) -> TableView:
+    """Steps 1-4 of the module docstring: the table plane and the candidate points above it
+    (arguments as :func:`segment_object`'s).
+
+    Raises:
+        SegmentationError: no valid depth, no plane, or no horizontal plane.
+    """
+    valid, cloud = valid_points(depth, K, min_depth, max_depth)
+    if valid.sum() < 3:
+        raise SegmentationError(
+            f"no valid depth: {int(valid.sum())} pixels in the working range "
+            f"{min_depth}-{max_depth} m (all zero, NaN or out of range?)"
+        )
+    sampled = np.zeros_like(valid)
+    sampled[::ransac_stride, ::ransac_stride] = True
+    sample_points = cloud[valid & sampled]
+    planes = ransac_planes(
+        sample_points,
+        threshold=plane_threshold,
+        iterations=ransac_iterations,
+        max_planes=max_planes,
+        min_inliers=max(int(min_plane_fraction * len(sample_points)), 3),
+        seed=rng_seed,
+    )
+    if not planes:
+        raise SegmentationError(
+            f"no plane found: RANSAC found no plane holding {min_plane_fraction:.0%} of "
+            f"{len(sample_points)} sampled points (threshold {plane_threshold} m)"
+        )
+    table = choose_table(planes, np.asarray(up), max_tilt_deg)
+    if table is None:
+        normals = ", ".join(np.array2string(p[0][:3], precision=2) for p in planes)
+        raise SegmentationError(
+            f"no horizontal plane: {len(planes)} planes found (normals {normals}), none within "
+            f"{max_tilt_deg} degrees of up {tuple(up)}; pass the camera's up direction"
+        )
+    plane, sample_inliers = refine_plane(table[0], sample_points, plane_threshold)
+    points = cloud[valid]
+    height = height_above(points, plane)
+    inliers = np.abs(height) < plane_threshold
+    above = (height > min_height) & (height < max_height)
+    above[above] = inside_table(points[above], sample_points[sample_inliers], plane, hull_margin)
+    return TableView(valid, points, plane, int(inliers.sum()), len(planes), above)
+
+
 def segment_object(
     depth: np.ndarray,
     K: np.ndarray,
@@ -329,64 +429,69 @@ def segment_object(
             the table, or no cluster large enough (the message says which and what to try).
     """
     depth, K = _check_inputs(depth, K, pick)
-    valid, cloud = valid_points(depth, K, min_depth, max_depth)
-    if valid.sum() < 3:
-        raise SegmentationError(
-            f"no valid depth: {int(valid.sum())} pixels in the working range "
-            f"{min_depth}-{max_depth} m (all zero, NaN or out of range?)"
-        )
-    sampled = np.zeros_like(valid)
-    sampled[::ransac_stride, ::ransac_stride] = True
-    sample_points = cloud[valid & sampled]
-    planes = ransac_planes(
-        sample_points,
-        threshold=plane_threshold,
-        iterations=ransac_iterations,
-        max_planes=max_planes,
-        min_inliers=max(int(min_plane_fraction * len(sample_points)), 3),
-        seed=rng_seed,
-    )
-    if not planes:
-        raise SegmentationError(
-            f"no plane found: RANSAC found no plane holding {min_plane_fraction:.0%} of "
-            f"{len(sample_points)} sampled points (threshold {plane_threshold} m)"
-        )
-    table = choose_table(planes, np.asarray(up), max_tilt_deg)
-    if table is None:
-        normals = ", ".join(np.array2string(p[0][:3], precision=2) for p in planes)
-        raise SegmentationError(
-            f"no horizontal plane: {len(planes)} planes found (normals {normals}), none within "
-            f"{max_tilt_deg} degrees of up {tuple(up)}; pass the camera's up direction"
-        )
-    plane, sample_inliers = refine_plane(table[0], sample_points, plane_threshold)
-    points = cloud[valid]
-    height = height_above(points, plane)
-    inliers = np.abs(height) < plane_threshold
-    above = (height > min_height) & (height < max_height)
-    above[above] = inside_table(points[above], sample_points[sample_inliers], plane, hull_margin)
-    if not above.any():
+    options = locals()  # the arguments, find_table's among them
+    view = find_table(depth, K, **{name: options[name] for name in _TABLE_ARGS})
+    if not view.above.any():
         raise SegmentationError(
             f"nothing above the table: no point {min_height}-{max_height} m above the table "
-            f"plane within its extent ({int(inliers.sum())} table pixels)"
+            f"plane within its extent ({view.table_inliers} table pixels)"
         )
-    labels = dbscan_labels(points[above], dbscan_eps, dbscan_min_points, max_cluster_points)
+    above = view.points[view.above]
+    labels = dbscan_labels(above, dbscan_eps, dbscan_min_points, max_cluster_points)
     _, sizes = np.unique(labels[labels >= 0], return_counts=True)
-    chosen = pick_cluster(labels, points[above], K, depth.shape, pick, min_object_points)
+    chosen = pick_cluster(labels, above, K, depth.shape, pick, min_object_points)
     if chosen is None:
         raise SegmentationError(
-            f"nothing above the table: {int(above.sum())} points above it, but no DBSCAN cluster "
+            f"nothing above the table: {len(above)} points above it, but no DBSCAN cluster "
             f"of {min_object_points} or more (eps {dbscan_eps} m); clusters: {sorted(sizes)[::-1]}"
         )
-    object_points = np.zeros(len(points), dtype=bool)
-    object_points[np.flatnonzero(above)[labels == chosen]] = True
-    mask = np.zeros(depth.shape, dtype=bool)
-    mask[valid] = object_points
-    return Segmentation(
-        mask=mask,
-        plane=plane,
-        points=points[object_points],
-        table_inliers=int(inliers.sum()),
-        planes_found=len(planes),
-        candidates=int(above.sum()),
-        cluster_sizes=tuple(int(s) for s in sorted(sizes, reverse=True)),
-    )
+    return view.segmentation(labels == chosen, tuple(int(n) for n in sorted(sizes, reverse=True)))
+
+
+def segment_clusters(
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    dbscan_eps: float = 0.02,
+    dbscan_min_points: int = 10,
+    max_cluster_points: int = 1500,
+    min_object_points: int = 50,
+    **table: Any,
+) -> list[Segmentation]:
+    """Every object cluster on the table, largest first, from depth alone (steps 1-5 of the
+    module docstring, keeping every DBSCAN cluster of at least ``min_object_points``):
+    objects that touch, seen from the camera, are one cluster, as on a real robot.
+
+    Args: as :func:`segment_object` (``table``: its steps 1-4 keyword arguments, ``rng_seed``
+    included; ``max_cluster_points`` applies to all clusters together).
+
+    Returns:
+        one :class:`Segmentation` a cluster (the same plane; ``cluster_sizes`` every cluster's).
+
+    Raises:
+        SegmentationError: bad input, no valid depth, no plane, or no horizontal plane (an
+            empty table gives an empty list).
+    """
+    depth, K = _check_inputs(depth, K, "largest")
+    view = find_table(depth, K, **(table_defaults() | table))
+    if not view.above.any():
+        return []
+    above = view.points[view.above]
+    labels = dbscan_labels(above, dbscan_eps, dbscan_min_points, max_cluster_points)
+    ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
+    order = np.argsort(-sizes, kind="stable")
+    all_sizes = tuple(int(n) for n in sizes[order])
+    return [
+        view.segmentation(labels == ids[k], all_sizes)
+        for k in order
+        if sizes[k] >= min_object_points
+    ]
+
+
+def table_defaults() -> dict[str, Any]:
+    """:func:`segment_object`'s defaults of :func:`find_table`'s keyword arguments."""
+    parameters = inspect.signature(segment_object).parameters
+    return {name: parameters[name].default for name in _TABLE_ARGS}
+
+
+_TABLE_ARGS = tuple(inspect.signature(find_table).parameters)[2:]  # its keyword arguments

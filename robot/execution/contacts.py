@@ -1,4 +1,5 @@
-"""Contact queries of a trial: the robot with the table and floor, the hand with the object."""
+"""Contact queries of a trial: the robot with the table and floor, the hand with the objects (all
+of a scene's: a clutter scene's candidates are checked against every object)."""
 
 from __future__ import annotations
 
@@ -31,15 +32,19 @@ def _contacts_between(
     ]
 
 
-def fingers_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
-    """Whether the (left, right) fingers, pad or link, touch the object in ``data``'s contacts.
+def fingers_touching(
+    scene: Scene, data: mujoco.MjData, geoms: np.ndarray | None = None
+) -> tuple[bool, bool]:
+    """Whether the (left, right) fingers, pad or link, touch the object (any of the geoms
+    ``geoms``, default every object's ``scene.object_geoms``) in ``data``'s contacts.
 
     This, not the pads' gap, tells a grasp from an empty close: a mug's or bowl's wall is 3-5 mm
     thick, so a firm pinch of it leaves the pads 1-4 mm apart (they sink into it a little). A
     finger counts by any of its geoms: a mug may end squeezed between one pad and the other
     finger's link."""
+    objects = scene.object_geoms if geoms is None else geoms
     geoms = np.asarray(data.contact.geom[: data.ncon])
-    on_object = np.isin(geoms, scene.object_geoms)
+    on_object = np.isin(geoms, objects)
     bodies = scene.model.geom_bodyid[geoms]
 
     def touches(pad: int) -> bool:
@@ -48,6 +53,15 @@ def fingers_touching(scene: Scene, data: mujoco.MjData) -> tuple[bool, bool]:
 
     left, right = scene.hsr.pad_geom_ids
     return touches(left), touches(right)
+
+
+def held_object(scene: Scene, data: mujoco.MjData) -> int | None:
+    """Index (``scene.object_sets``) of the first object both fingers touch in ``data``'s
+    contacts, or None: the object in the hand."""
+    for index, geoms in scene.object_sets():
+        if all(fingers_touching(scene, data, geoms)):
+            return index
+    return None
 
 
 def hand_collides(scene: Scene, qpos: np.ndarray) -> bool:

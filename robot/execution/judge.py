@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from robot.execution.config import JOINT_SPEEDS, ExecutionConfig, GraspOutcome, TrialAbort
-from robot.execution.contacts import fingers_touching
+from robot.execution.contacts import fingers_touching, held_object
 from robot.execution.drive import Driver
 from robot.execution.plan import Planner
 from robot.hsr import HAND_ACTUATOR, WHOLE_BODY_JOINTS
@@ -75,11 +75,12 @@ class _Trial(Planner, Driver):
             self._timed("approach", self._drive, approach[1:], cfg.approach_speed, "the approach")
             self.checking_push = False  # from here on the object is meant to move
             gap = self._timed("close", self._close)
-            if not all(fingers_touching(self.scene, self.data)):
+            held = held_object(self.scene, self.data)  # the object between both fingers
+            if held is None:
                 raise TrialAbort(
                     "missed", f"the fingers closed to {gap * 1e3:.1f} mm, {self._fingers()}"
                 )
-            z0 = self.scene.object_pose()[2, 3]
+            z0 = self.scene.object_pose(held)[2, 3]
             lift = self.target.copy()
             i = WHOLE_BODY_JOINTS.index("arm_lift_joint")
             lift[i] = min(lift[i] + cfg.lift_height, self.hsr.wb_upper[i])
@@ -88,9 +89,10 @@ class _Trial(Planner, Driver):
             self._timed("hold", self._run, cfg.hold_time, "the hold")
             mujoco.mj_forward(self.model, self.data)
             gap = self.hsr.finger_gap(self.data)
-            lifted = float(self.scene.object_pose()[2, 3] - z0)
-            clearance = self.scene.object_height_above_table()
-            if all(fingers_touching(self.scene, self.data)) and clearance >= cfg.lifted_clearance:
+            lifted = float(self.scene.object_pose(held)[2, 3] - z0)
+            clearance = self.scene.object_height_above_table(held)
+            still_held = held_object(self.scene, self.data) == held
+            if still_held and clearance >= cfg.lifted_clearance:
                 reason, detail, ok = (
                     "success",
                     f"held {clearance * 1e3:.0f} mm above the table",
