@@ -10,6 +10,8 @@ Every method maps one observation (head-camera depth, intrinsics, the segmentati
 - ``fused``: both sets ranked on one scale, the baseline's geometric score of each pose averaged
   with DGCM-Net's experience near it (:func:`robot.fusion.fuse_union`; the paper's rule,
   :func:`dgcmjax.experience.clustering.fuse_scores`, rescored only the baseline's).
+- a user's own function, ``PATH.py:FUNCTION`` or ``package.module:FUNCTION``
+  (:mod:`robot.user_method`; docs/design.md section 6, "Plugging in your own method").
 """
 
 from __future__ import annotations
@@ -33,11 +35,14 @@ MODEL_METHODS = ("dgcm", "fused")  # the methods that need a model and an experi
 
 @dataclass
 class Observation:
-    """What a method sees: depth (H, W) metres, K (3, 3), and the object's segmentation."""
+    """What a method sees: depth (H, W) metres, K (3, 3), the object's segmentation, and the
+    head camera's pose T_world_camera (4, 4) (OpenCV camera frame in the z-up world; None where
+    the caller has no robot scene)."""
 
     depth: np.ndarray
     K: np.ndarray
     segmentation: Segmentation
+    T_world_camera: np.ndarray | None = None
 
     @functools.cached_property
     def normals(self) -> np.ndarray:
@@ -58,6 +63,9 @@ class Proposals:
         source: the method whose candidates these are (the incremental method switches).
         sets: the candidate sets a combining method ranked, by method name (``fused``'s
             ``antipodal`` and ``dgcm``), each best first; empty for a single method.
+        failure: ``(reason, detail)`` when the method failed to answer (a user's function
+            raised, 'method-error', or returned no grasps, 'no-proposal', or something that is
+            not grasps, 'bad-proposal'); None when it answered.
     """
 
     candidates: list[Candidate]
@@ -65,6 +73,7 @@ class Proposals:
     timings_ms: dict[str, float] = field(default_factory=dict)
     source: str = ""
     sets: dict[str, list[Candidate]] = field(default_factory=dict)
+    failure: tuple[str, str] | None = None
 
 
 class DgcmMethod:
@@ -193,16 +202,48 @@ class FirstProposing:
         return proposals
 
 
+#: Users' methods by name (:func:`register_method`), which :func:`make_method` returns.
+USER_METHODS: dict[str, object] = {}
+
+
+def register_method(method) -> str:
+    """Register a user's ``method`` (a :class:`robot.user_method.UserMethod`) under its name, so
+    that ``make_method(name)`` and the experiments that call it (``run_trials``) find it;
+    returns the name.
+
+    Raises:
+        ValueError: the name is a built-in method's (its records would mix with that method's).
+    """
+    if method.name in METHODS:
+        raise ValueError(
+            f"{method.name!r} is a built-in method's name: rename the function "
+            "(records and tables name a method by its function's name)"
+        )
+    USER_METHODS[method.name] = method
+    return method.name
+
+
 def make_method(name: str, model=None, store=None, settings: TransferSettings = DEFAULT_SETTINGS):
-    """The method ``name`` (one of ``METHODS``, or several joined by commas: the first of them
-    that proposes anything, :class:`FirstProposing`); ``dgcm`` and ``fused`` need a model and
-    store, and transfer grasps with ``settings``."""
+    """The method ``name`` (one of ``METHODS``, a registered user's method, ``PATH.py:FUNCTION``
+    or ``package.module:FUNCTION`` loaded now (:func:`robot.user_method.load_user_method`), or
+    several joined by commas: the first of them that proposes anything,
+    :class:`FirstProposing`); ``dgcm`` and ``fused`` need a model and store, and transfer
+    grasps with ``settings``."""
     if "," in name:
         return FirstProposing(
             make_method(n.strip(), model, store, settings) for n in name.split(",")
         )
+    if ":" in name:
+        from robot.user_method import load_user_method
+
+        return load_user_method(name)
+    if name in USER_METHODS:
+        return USER_METHODS[name]
     if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
+        raise ValueError(
+            f"unknown method {name!r}: choose one of {', '.join(METHODS)}, "
+            "or your own function as PATH.py:FUNCTION or package.module:FUNCTION"
+        )
     if name in MODEL_METHODS and (model is None or store is None):
         raise ValueError(f"method {name!r} needs a model (--model) and an experience database")
     if name == "dgcm":

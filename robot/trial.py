@@ -11,7 +11,8 @@
    limited force, lift 5 cm, hold) and judged: fingers not closed fully and the object held.
 
 Every failure has a reason: 'no-proposal' (segmentation or method found nothing), 'unreachable',
-'collision', 'missed', 'slipped', 'unstable', 'error'. Nothing raises out of a trial.
+'collision', 'missed', 'slipped', 'unstable', 'error', and for a user's method 'method-error' (it
+raised) and 'bad-proposal' (it returned what is not grasps). Nothing raises out of a trial.
 """
 
 from __future__ import annotations
@@ -146,7 +147,7 @@ def run_trial(
             record.reason, record.detail = "no-proposal", f"segmentation: {error}"
             return record
         tick("segment")
-        observation = Observation(depth, scene.K, segmentation)
+        observation = Observation(depth, scene.K, segmentation, scene.T_world_camera())
         proposals = method.propose(observation, np.random.default_rng(seed))
         tick("propose")
         record.candidates = len(proposals.candidates)
@@ -155,7 +156,8 @@ def run_trial(
             None if not np.isfinite(proposals.nearest_distance) else proposals.nearest_distance
         )
         if not proposals.candidates:
-            record.reason, record.detail = "no-proposal", f"{method.name} proposed nothing"
+            failure = proposals.failure or ("no-proposal", f"{method.name} proposed nothing")
+            record.reason, record.detail = failure
             return record
         T_world_camera = scene.T_world_camera()
         chosen, first_reason = None, None
