@@ -17,6 +17,7 @@ from dgcmjax.experience.clustering import (
     grasp_is_correct,
     mean_pose,
 )
+from dgcmjax.experience.icp import PointTree
 from dgcmjax.experience.record import (
     ROTATIONS_DEG,
     build_group,
@@ -251,6 +252,71 @@ def test_surface_agreement_counts_the_points_laid_within_the_distance():
     assert surface_agreement(plane, plane, lift, 0.005) == 0.0
     half = plane[plane[:, 0] < 0.055]  # the six columns x <= 5 cm of eleven
     assert surface_agreement(plane, half, np.eye(4), 0.005) == pytest.approx(66 / 121)
+
+
+def test_point_tree_finds_the_nearest_point_strictly_within_the_radius_as_a_kd_tree():
+    rng = np.random.default_rng(5)
+    points = np.concatenate([rng.normal(0, 0.03, (400, 3)), rng.normal(0.2, 0.01, (50, 3))])
+    points = np.concatenate([points, points[:20]])  # duplicates: either copy is the nearest
+    queries = np.concatenate([rng.normal(0, 0.05, (300, 3)), [[5.0, 5.0, 5.0], [-1e3, 0, 0]]])
+    tree = PointTree(points)
+    for radius in (0.002, 0.01, 0.05):
+        index, distance = tree.nearest(queries, radius)
+        expected, _ = cKDTree(points).query(queries, distance_upper_bound=radius)
+        np.testing.assert_array_equal(index >= 0, np.isfinite(expected))
+        found = index >= 0
+        np.testing.assert_allclose(distance[found], expected[found], rtol=0, atol=1e-15)
+        gaps = np.linalg.norm(tree.points[index[found]] - queries[found], axis=1)
+        np.testing.assert_allclose(gaps, distance[found], rtol=0, atol=1e-15)
+    lone = PointTree(np.zeros((1, 3)))
+    assert lone.nearest([[0.5, 0.0, 0.0]], 0.5)[0][0] == -1  # at the radius is outside
+    assert lone.nearest([[0.5, 0.0, 0.0]], 0.5 + 1e-9)[0][0] == 0
+    assert len(PointTree(np.zeros((0, 3)))) == 0
+    assert PointTree(np.zeros((0, 3))).nearest(queries, 0.01)[0].max() == -1
+
+
+def test_icps_on_one_shared_tree_are_open3ds_icps_each_on_its_own(mug_views):
+    """Open3D's registration_icp (a tree of the target built by every call) and PointTree.icp
+    (one tree for all) on the same real surfaces: the same transform (to float64 rounding of
+    the sums, which Open3D's threads order differently) and the same fitness."""
+    import open3d as o3d
+
+    registration = o3d.pipelines.registration
+
+    def cloud(points):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+    target = mug_views[0][2].points[mug_views[0][2].mask]
+    other = mug_views[1][2].points[mug_views[1][2].mask]
+    tree = PointTree(target)
+    rng = np.random.default_rng(2)
+    starts = []
+    for _ in range(6):
+        R = Rotation.from_rotvec(rng.normal(0, 0.05, 3)).as_matrix()
+        starts.append(
+            pose(R, target.mean(axis=0) - R @ other.mean(axis=0) + rng.normal(0, 0.004, 3))
+        )
+    starts.append(pose(np.eye(3), [1.0, 0.0, 0.0]))  # nothing within reach: init, fitness 0
+    sources = [other, other[::7], target[other.shape[0] % 5 :: 3]]
+    fitnesses = []
+    for source in sources:
+        for init in starts:
+            for distance in (0.005, 0.01):
+                want = registration.registration_icp(
+                    cloud(source),
+                    cloud(target),
+                    distance,
+                    init,
+                    registration.TransformationEstimationPointToPoint(),
+                    registration.ICPConvergenceCriteria(max_iteration=30),
+                )
+                T, fitness = tree.icp(source, init, distance)
+                np.testing.assert_allclose(T, want.transformation, rtol=0, atol=1e-9)
+                assert fitness == pytest.approx(want.fitness, abs=1e-12)
+                fitnesses.append(fitness)
+    assert min(fitnesses) == 0.0 and max(fitnesses) > 0.9  # both ends were exercised
+    with pytest.raises(ValueError, match="max_distance must be positive"):
+        tree.icp(other, np.eye(4), 0.0)
 
 
 def test_roi_weights_give_the_roi_its_share_and_the_roi_alone_at_one():

@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from dgcmjax.experience.clustering import GraspCluster, cluster_grasps
+from dgcmjax.experience.icp import PointTree
 from dgcmjax.experience.record import Experience
 from dgcmjax.experience.transfer import (
     DEFAULT_SETTINGS,
@@ -211,8 +212,9 @@ class GraspProposer:
             predicted = self.model.decode(f_i, f_e, c_e, geometry_skips, vdnoc_skips)
         tick("decode")
         proposals, failures = [], []
+        tree = PointTree(crop.points[crop.mask])  # every transfer's ICPs and agreement share it
         for e, d, v in zip(experiences, distances, predicted, strict=True):
-            out = transfer_grasp(crop.points, crop.mask, v, e, float(d), self.settings)
+            out = transfer_grasp(crop.points, crop.mask, v, e, float(d), self.settings, tree)
             if isinstance(out, GraspProposal) and not within_range(out.T_cam_grasp):
                 out = TransferFailure("too-far", e.id)
             (proposals if isinstance(out, GraspProposal) else failures).append(out)

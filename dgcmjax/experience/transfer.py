@@ -17,9 +17,10 @@ For an input crop i, an experience e and the decoder's V_{i;e} (i's pixels in e'
    restores the paper's.
 3. Translation: the difference of the mid-range centres ((max + min) / 2, as eq. 1) of the two
    corresponding ROI point sets, in metres, after the rotation.
-4. Rotation refinement (not in the paper; ``object_icp``): ICP (Open3D, point-to-point) of e's
-   whole object points onto i's, from that start moved to the position step 5 finds; its
-   rotation is kept and step 3 redone with it. Correspondences fix the side of a mug's handle
+4. Rotation refinement (not in the paper; ``object_icp``): ICP (point-to-point, Open3D's
+   algorithm on one k-d tree of i's points that all of a query's transfers share:
+   :mod:`dgcmjax.experience.icp`) of e's whole object points onto i's, from that start moved to
+   the position step 5 finds; its rotation is kept and step 3 redone with it. Correspondences fix the side of a mug's handle
    only loosely (a median 25 degrees off on the semantic queries), the shape well (6).
 5. ICP of e's ROI points onto i's object points, from that start. On a rim or a cylinder the
    ROI slides freely about the symmetry axis and ICP then turns the grasp, so by default only
@@ -45,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dgcmjax.experience.icp import PointTree
 from render.camera import backproject
 from render.gripper import GRASP_MARGIN, MAX_GRASP_WIDTH
 from render.preprocess import from_vdnoc
@@ -206,29 +208,6 @@ def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def icp(
-    source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: float
-) -> tuple[np.ndarray, float]:
-    """Point-to-point ICP (Open3D) of (N, 3) ``source`` onto (M, 3) ``target`` from ``init``.
-
-    Returns the (4, 4) refined transform and its fitness (fraction of matched source points).
-    """
-    import open3d as o3d
-
-    def cloud(points: np.ndarray):
-        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-
-    result = o3d.pipelines.registration.registration_icp(
-        cloud(source),
-        cloud(target),
-        max_distance,
-        init,
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30),
-    )
-    return np.asarray(result.transformation), float(result.fitness)
-
-
 @dataclass
 class GraspProposal:
     """A grasp for the input view.
@@ -326,13 +305,13 @@ DEFAULT_SETTINGS = TransferSettings()
 
 
 def surface_agreement(
-    source: np.ndarray, target: np.ndarray, T: np.ndarray, distance: float
+    source: np.ndarray, target: np.ndarray | PointTree, T: np.ndarray, distance: float
 ) -> float:
-    """Fraction of (N, 3) ``source`` points that the (4, 4) ``T`` puts within ``distance``
-    (metres) of the nearest of (M, 3) ``target`` points."""
+    """Fraction of (N, 3) ``source`` points that the (4, 4) ``T`` puts strictly within
+    ``distance`` (metres) of the nearest ``target`` point ((M, 3), or their :class:`PointTree`)."""
+    tree = target if isinstance(target, PointTree) else PointTree(target)
     moved = source @ T[:3, :3].T + T[:3, 3]
-    nearest, _ = cKDTree(target).query(moved, distance_upper_bound=distance)
-    return float(np.mean(np.isfinite(nearest)))
+    return float(np.mean(tree.nearest(moved, distance)[0] >= 0))
 
 
 def fitted_width(
@@ -355,6 +334,7 @@ def align_experience(
     experience,
     experience_points: np.ndarray,
     settings: TransferSettings,
+    tree: PointTree | None = None,
 ) -> tuple[np.ndarray, float]:
     """(4, 4) ``T_input_experience`` and the ROI ICP's fitness (steps 2-5 of the module
     docstring).
@@ -363,7 +343,9 @@ def align_experience(
         object_points: (N, 3) the input's object points (metres, camera frame).
         values: (N, 3) V_{i;e} of those points. matched: (N,) bool the input's ROI.
         experience_points: (M, 3) the experience's object points (metres, its camera frame).
+        tree: the :class:`PointTree` of ``object_points`` (built here when None).
     """
+    tree = PointTree(object_points) if tree is None else tree
     e = experience
     corresponding = from_vdnoc(values, e.vdnoc_center, e.vdnoc_extent)  # (N, 3) in e, metres
     if settings.rotation_region == "object":
@@ -380,7 +362,7 @@ def align_experience(
         return rigid(R, t)
 
     def roi_icp(T: np.ndarray) -> tuple[np.ndarray, float]:  # step 5, 'translation' mode
-        refined, fitness = icp(roi, object_points, T, settings.icp_distance)
+        refined, fitness = tree.icp(roi, T, settings.icp_distance)
         moved = T.copy()
         moved[:3, 3] += (refined @ centre - T @ centre)[:3]
         return moved, fitness
@@ -388,11 +370,11 @@ def align_experience(
     T = placed(R)
     if settings.object_icp:  # step 4, from the position the ROI's ICP finds
         start = roi_icp(T)[0]
-        T = placed(icp(experience_points, object_points, start, settings.icp_distance)[0][:3, :3])
+        T = placed(tree.icp(experience_points, start, settings.icp_distance)[0][:3, :3])
     if settings.icp_mode == "none":
         return T, 0.0
     if settings.icp_mode == "full":
-        return icp(roi, object_points, T, settings.icp_distance)
+        return tree.icp(roi, T, settings.icp_distance)
     return roi_icp(T)
 
 
@@ -403,6 +385,7 @@ def transfer_grasp(
     experience,
     distance: float,
     settings: TransferSettings = DEFAULT_SETTINGS,
+    tree: PointTree | None = None,
 ) -> GraspProposal | TransferFailure:
     """Carry ``experience``'s grasp onto the input view (module docstring, steps 1-7).
 
@@ -412,6 +395,8 @@ def transfer_grasp(
         predicted_vdnoc: (S, S, 3) V_{i;e} from the decoder (or the true one, for an oracle).
         experience: a :class:`dgcmjax.experience.record.Experience`.
         distance: ||f_i - f_e|| (the score is ``exp(-distance)`` times the agreement).
+        tree: the :class:`PointTree` of ``input_points[input_mask]``, built once for all of a
+            query's transfers (here when None).
     """
     e, region = experience, settings.region
     targets = e.vdnoc[e.roi]
@@ -423,8 +408,11 @@ def transfer_grasp(
     if matched.sum() < MIN_ROI_POINTS:
         return TransferFailure("no-roi", e.id)
     object_points = input_points[input_mask]
+    tree = PointTree(object_points) if tree is None else tree
     experience_points = view_points(e.depth_crop, e.mask, e.K_crop)
-    T, fitness = align_experience(object_points, values, matched, e, experience_points, settings)
+    T, fitness = align_experience(
+        object_points, values, matched, e, experience_points, settings, tree
+    )
     grasp = T @ e.T_cam_grasp
     offset_e = surface_offset(experience_points, e.T_cam_grasp, e.width, region)
     offset_i = surface_offset(object_points, grasp, e.width, region)
@@ -440,9 +428,7 @@ def transfer_grasp(
     agreement = 1.0
     if settings.agreement_distance is not None:
         T[:3, 3] += stand_off  # the transform the grasp was given
-        agreement = surface_agreement(
-            experience_points, object_points, T, settings.agreement_distance
-        )
+        agreement = surface_agreement(experience_points, tree, T, settings.agreement_distance)
         if agreement == 0.0:
             return TransferFailure("disagrees", e.id)
     return GraspProposal(
