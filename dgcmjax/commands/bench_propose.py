@@ -1,6 +1,6 @@
 """Inference benchmark: a whole grasp query on the numpy and the JAX path, and retrieval at 1e6.
 
-    python -m dgcmjax.commands.bench_propose [--model M] [--experiences 10000] --json PATH
+    python -m dgcmjax.commands.bench_propose [--model M] [--experiences 10000] [--reference DIR] --json PATH
 
 Builds an on-disk experience database of ``--experiences`` rows (rendered views of every
 procedural class with their top grasps, each with its four rotated duplicates), then times
@@ -16,13 +16,20 @@ experiences whose distances to it differ by less than that may come back in eith
 trade the k-th place: decoded VD-NOC is compared per experience id, never by rank (by rank, a
 swapped pair compares two experiences' predictions, 0.59 apart, as reported from an AMD
 machine), and the neighbour sets are reported on their own.
+
+``--reference DIR`` (a checkout of another commit: ``git worktree add DIR COMMIT``) replays the
+numpy queries with that checkout's code on the same database in a subprocess, right after this
+code's, and reports under ``reference`` its ``numpy_ms_per_query``, stages and ``speedup`` (its
+time over this code's) and how the proposals agree (:func:`proposal_agreement`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -135,6 +142,103 @@ def _differences_are_ties(a, b) -> bool:
     return True
 
 
+def proposal_record(result) -> dict:
+    """A :class:`~dgcmjax.experience.proposer.ProposalResult`'s outcome as JSON: per retrieved
+    experience its proposal (pose, width, score) or failure reason, and the clusters."""
+    return {
+        "proposals": {
+            str(p.experience_id): {
+                "T": np.asarray(p.T_cam_grasp).tolist(),
+                "width": float(p.width),
+                "score": float(p.score),
+            }
+            for p in result.proposals
+        },
+        "failures": {str(f.experience_id): f.reason for f in result.failures},
+        "clusters": [
+            {"T": np.asarray(c.T_cam_grasp).tolist(), "width": float(c.width), "score": c.score}
+            for c in result.clusters
+        ],
+    }
+
+
+def proposal_agreement(reference: Sequence[dict], records: Sequence[dict]) -> dict:
+    """How two codes' :func:`proposal_record` of the same queries agree: ``same_outcomes`` (the
+    same experiences proposed and failed, for the same reasons, and as many clusters), then over
+    the proposals of the same experience and the clusters of the same rank the largest
+    translation difference (mm), rotation angle between them (degrees), width (mm) and score
+    difference relative to the reference's."""
+    from scipy.spatial.transform import Rotation
+
+    same = True
+    dt = dr = dw = ds = 0.0
+
+    def compare(a: dict, b: dict) -> None:
+        nonlocal dt, dr, dw, ds
+        Ta, Tb = np.asarray(a["T"]), np.asarray(b["T"])
+        dt = max(dt, 1e3 * float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])))
+        turn = Ta[:3, :3].T @ Tb[:3, :3]
+        dr = max(dr, float(np.degrees(Rotation.from_matrix(turn).magnitude())))
+        dw = max(dw, 1e3 * abs(a["width"] - b["width"]))
+        ds = max(ds, abs(a["score"] - b["score"]) / max(abs(a["score"]), 1e-12))
+
+    for a, b in zip(reference, records, strict=True):
+        same &= a["failures"] == b["failures"] and a["proposals"].keys() == b["proposals"].keys()
+        same &= len(a["clusters"]) == len(b["clusters"])
+        for key in a["proposals"].keys() & b["proposals"].keys():
+            compare(a["proposals"][key], b["proposals"][key])
+        for ca, cb in zip(a["clusters"], b["clusters"], strict=False):
+            compare(ca, cb)
+    return {
+        "same_outcomes": bool(same),
+        "max_translation_mm": dt,
+        "max_rotation_deg": dr,
+        "max_width_mm": dw,
+        "max_score_rel": ds,
+    }
+
+
+def replay(model_path: Path, db_dir: Path, queries_path: Path, out_path: Path) -> None:
+    """Time numpy queries (an .npz of depth, mask, K stacks) on a database with whatever
+    ``dgcmjax`` is importable; write the median, stages and :func:`proposal_record`s as JSON."""
+    from dgcmjax.experience.database import ExperienceDB
+    from dgcmjax.experience.proposer import GraspProposer
+
+    z = np.load(queries_path)
+    queries = list(zip(z["depth"], z["mask"], z["K"], strict=True))
+    db = ExperienceDB.open(db_dir)
+    ms, stages, results = time_queries(GraspProposer(load_model(model_path, "numpy"), db), queries)
+    db.close()
+    out = {"ms": ms, "stages": stages, "records": [proposal_record(r) for r in results]}
+    out_path.write_text(json.dumps(out))
+
+
+def run_reference(checkout: Path, model_path: Path, db_dir: Path, queries: list, tmp: Path) -> dict:
+    """:func:`replay` with the code of ``checkout`` (its directory first on PYTHONPATH) in a
+    subprocess; returns what it wrote."""
+    queries_path, out_path = tmp / "queries.npz", tmp / "reference.json"
+    np.savez(
+        queries_path,
+        **{k: np.stack([q[i] for q in queries]) for i, k in enumerate(("depth", "mask", "K"))},
+    )
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(checkout), os.environ.get("PYTHONPATH", "")])
+    )
+    command = [sys.executable, __file__, "--replay", str(db_dir), str(queries_path), str(out_path)]
+    subprocess.run([*command, "--model", str(model_path)], env=env, cwd=checkout, check=True)
+    return json.loads(out_path.read_text())
+
+
+def git_commit(directory: Path) -> str:
+    """``git rev-parse --short HEAD`` of a checkout ('unknown' outside git)."""
+    done = subprocess.run(
+        ["git", "-C", str(directory), "rev-parse", "--short", "HEAD"],
+        capture_output=True,
+        text=True,
+    )
+    return done.stdout.strip() or "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m dgcmjax.commands.bench_propose",
@@ -148,7 +252,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--retrieval-rows", type=int, default=1_000_000)
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--reference",
+        default=None,
+        help="a checkout of another commit (git worktree add DIR COMMIT): compare with its code",
+    )
+    parser.add_argument(
+        "--replay", nargs=3, metavar=("DB", "QUERIES", "OUT"), help=argparse.SUPPRESS
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.replay:
+        replay(Path(args.model), *(Path(a) for a in args.replay))
+        return 0
+    reference_dir = None if args.reference is None else Path(args.reference).resolve()
+    if reference_dir is not None and not (reference_dir / "dgcmjax").is_dir():
+        print(
+            f"error: --reference {args.reference} is no checkout of this project (no dgcmjax/ in "
+            "it): make one with git worktree add DIR COMMIT",
+            file=sys.stderr,
+        )
+        return 2
 
     from dgcmjax.commands.bench_knn import benchmark_retrieval
     from dgcmjax.experience.proposer import GraspProposer
@@ -167,6 +290,20 @@ def main(argv: list[str] | None = None) -> int:
         numpy_ms, numpy_stages, numpy_results = time_queries(
             GraspProposer(numpy_model, db), queries
         )
+        reference = None
+        if reference_dir is not None:
+            try:
+                reference = run_reference(
+                    reference_dir, model_path, Path(tmp) / "db", queries, Path(tmp)
+                )
+            except subprocess.CalledProcessError:
+                db.close()
+                print(
+                    f"error: the replay with {reference_dir}'s code failed (its message above): "
+                    "pick a commit that reads this database's schema",
+                    file=sys.stderr,
+                )
+                return 1
         jax_ms, jax_stages, jax_results = time_queries(GraspProposer(jax_model, db), queries)
         rows = len(db)
         db.close()
@@ -186,6 +323,15 @@ def main(argv: list[str] | None = None) -> int:
         "numpy_module": NUMPY_MODULE,
         "proposals_per_query": statistics.median(len(r.proposals) for r in numpy_results),
     }
+    if reference is not None:
+        report["reference"] = {
+            "checkout": str(reference_dir),
+            "commit": git_commit(reference_dir),
+            "numpy_ms_per_query": round(reference["ms"], 2),
+            "numpy_stages_ms": reference["stages"],
+            "speedup": round(reference["ms"] / numpy_ms, 3),
+            **proposal_agreement(reference["records"], [proposal_record(r) for r in numpy_results]),
+        }
     print(json.dumps(report, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
