@@ -475,3 +475,41 @@ def test_a_group_removed_between_search_and_read_is_searched_again(tmp_path, dat
     assert len(result.experiences) == len(robot) == 5  # the can's group is what is left
     robot.close()
     other.close()
+
+
+def test_the_benchs_proposal_agreement_measures_what_moved():
+    """bench_propose --reference compares two codes' proposals: a grasp moved 2 mm and turned
+    1 degree reads so, a changed failure reason or a lost cluster is a different outcome."""
+    from scipy.spatial.transform import Rotation
+
+    from dgcmjax.commands.bench_propose import proposal_agreement
+
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, 0.8]
+    moved = T.copy()
+    moved[:3, :3] = Rotation.from_euler("z", 1.0, degrees=True).as_matrix()
+    moved[:3, 3] += [0.0, 0.002, 0.0]
+
+    def record(T, score=0.5, reason="no-roi", clusters=1):
+        grasp = {"T": T.tolist(), "width": 0.05, "score": score}
+        return {
+            "proposals": {"3": grasp},
+            "failures": {"4": reason},
+            "clusters": [grasp] * clusters,
+        }
+
+    same = proposal_agreement([record(T)], [record(T)])
+    assert same == {
+        "same_outcomes": True,
+        "max_translation_mm": 0.0,
+        "max_rotation_deg": 0.0,
+        "max_width_mm": 0.0,
+        "max_score_rel": 0.0,
+    }
+    shifted = proposal_agreement([record(T)], [record(moved, score=0.55)])
+    assert shifted["same_outcomes"]
+    assert shifted["max_translation_mm"] == pytest.approx(2.0)
+    assert shifted["max_rotation_deg"] == pytest.approx(1.0)
+    assert shifted["max_score_rel"] == pytest.approx(0.1)
+    assert not proposal_agreement([record(T)], [record(T, reason="too-wide")])["same_outcomes"]
+    assert not proposal_agreement([record(T)], [record(T, clusters=0)])["same_outcomes"]

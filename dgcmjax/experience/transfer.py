@@ -342,7 +342,8 @@ def align_experience(
     Args:
         object_points: (N, 3) the input's object points (metres, camera frame).
         values: (N, 3) V_{i;e} of those points. matched: (N,) bool the input's ROI.
-        experience_points: (M, 3) the experience's object points (metres, its camera frame).
+        experience_points: (M, 3) the experience's object points (metres, its camera frame):
+            :func:`view_points` of its depth crop and mask.
         tree: the :class:`PointTree` of ``object_points`` (built here when None).
     """
     tree = PointTree(object_points) if tree is None else tree
@@ -354,7 +355,7 @@ def align_experience(
     else:
         R = trimmed_kabsch(corresponding[matched], object_points[matched], settings.trim)
 
-    roi = view_points(e.depth_crop, e.mask & e.roi, e.K_crop)
+    roi = experience_points[e.roi[e.mask & (e.depth_crop > 0)]]  # view_points of the ROI
     centre = np.append(roi.mean(axis=0), 1.0)
 
     def placed(R: np.ndarray) -> np.ndarray:  # step 3: the ROIs' mid-range centres together
