@@ -89,11 +89,11 @@ def test_missing_number_is_the_complement_of_the_list():
         "partner_offsets": np.asarray(offsets, np.int32),
     }
     views = {k: jax.numpy.asarray(v) for k, v in views.items()}
+    # Compiled once, as inside the step (called eagerly, each call traced its loop again: 20 s).
+    find = jax.jit(device_pairs.missing_number, static_argnames="steps")
     for a, row in enumerate(lists):
         missing = np.setdiff1d(np.arange(30), row)
-        found = [
-            int(device_pairs.missing_number(views, a, r, steps=5)) for r in range(len(missing))
-        ]
+        found = [int(find(views, a, r, steps=5)) for r in range(len(missing))]
         assert found == list(missing), a
 
 
