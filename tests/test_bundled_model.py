@@ -42,7 +42,8 @@ def held_out(tmp_path_factory) -> Dataset:
     """Instance 5 of every class (the instances training held out) rendered by the generator
     with the bundled model's data config (configs/data/small.py: 64 px, 60 poses x 5 scales,
     3,300 views): the documented evaluation's pool, with poses drawn afresh (the generator
-    seeds a pose by the object's index, here 0-10)."""
+    seeds a pose by the object's index, here 0-10). An objects spec names instances 0..n-1,
+    so the generator is handed the held-out instances as the dataset's objects."""
     objects = [make_procedural(c, HELD_OUT_INSTANCE, seed=0) for c in CLASSES.split(",")]
     config = load_config(
         SMALL_DATA, [f"--config.objects={CLASSES}", "--config.instances_per_class=1"]
