@@ -12,13 +12,18 @@ from conftest import REPO
 
 from dgcmjax.network.loading import load_model
 
+# The call's limit: the run's own margin (60 s), generation and the bench (about 90 s on two
+# cores, most of it compiling) and training's start, evaluation and export (about 50 s) leave
+# about 20 s of steps sized from the bench's step time.
+MINUTES = 3.5
 
-@pytest.mark.slow  # two minutes: every stage of the run
+
+@pytest.mark.slow  # under three minutes: every stage of the run
 def test_the_smoke_run_comes_back_in_at_most_eight_small_files(tmp_path):
     out, work = tmp_path / "out", tmp_path / "work"
     env = {**os.environ, "DGCMJAX_ALLOCATOR": "system"}
     done = subprocess.run(
-        ["bash", "scripts/accelerator_run.sh", str(out), "--smoke", "--minutes", "4"]
+        ["bash", "scripts/accelerator_run.sh", str(out), "--smoke", "--minutes", str(MINUTES)]
         + ["--workers", "2", "--work", str(work)],
         cwd=REPO,
         env=env,
@@ -35,7 +40,7 @@ def test_the_smoke_run_comes_back_in_at_most_eight_small_files(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     bench = json.loads((out / "bench.json").read_text())
     assert summary["stage"] == "done" and summary["compute_dtype"] == "bfloat16"
-    assert summary["elapsed_s"] <= 4 * 60 - summary["margin_s"] + 30
+    assert summary["elapsed_s"] <= MINUTES * 60 - summary["margin_s"] + 30
     assert summary["pairs_per_s_device_pipeline"] == bench["pairs_per_s_device_pipeline"] > 0
     assert summary["input_headroom"] == bench["input_headroom"] > 0
     assert summary["heldout"]["step"] == summary["training_steps"] >= 2
