@@ -100,41 +100,58 @@ def listeners(port: int) -> set[str]:
 # ------------------------------------------------------------------ joining and listening
 
 
-@pytest.mark.parametrize("bind", [None, "127.0.0.2"], ids=["coordinator", "bind"])
-def test_the_coordinator_listens_where_told_and_a_missing_process_ends_it(tmp_path, bind):
+def test_lone_processes_listen_where_told_and_end_in_one_line(tmp_path):
     """Issue 30, items 8 and 9: with ``--coordinator 127.0.0.1:PORT`` the coordinator listened on
     every interface (``*:PORT``), and a process whose peers never came waited JAX's 300 s, then
     aborted with a stack dump. It listens on 127.0.0.1 only (or the ``--bind`` address), and
-    ends after ``--init-timeout`` with one line saying who did not join."""
-    port = free_port()
-    extra = ["--init-timeout", "8"] + (["--bind", f"{bind}:{port}"] if bind else [])
-    log = tmp_path / "process-0.txt"
-    process = start(command(tmp_path / "run", port, 0, 2, *extra), log)
-    try:
-        seen: set[str] = set()
-        deadline = time.monotonic() + STARTUP_S
-        while not seen and process.poll() is None and time.monotonic() < deadline:
-            seen = listeners(port)
-            time.sleep(0.1)
-        want = {ipaddress.ip_address(bind or "127.0.0.1")}
-        got = {ipaddress.ip_address(a) for a in seen}
-        got = {a.ipv4_mapped or a if a.version == 6 else a for a in got}
-        assert got == want, f"listening on {seen} (want only {want})"
-    finally:
-        code, lines = finish(process, log, STARTUP_S + 8 + 30)
-    assert code == 1
-    line = one_clean_line(lines)
-    assert line.startswith("error: process 0 of 2: not all 2 processes joined the coordinator")
-    assert "within 8 s (--init-timeout)" in line
-
-
-def test_a_process_whose_coordinator_never_comes_ends_in_one_line(tmp_path):
-    log = tmp_path / "process-1.txt"
+    ends after ``--init-timeout`` with one line saying who did not join; so does a process
+    whose coordinator never comes. The three lone processes run at once (each mostly waits)."""
+    coordinators = {}  # bind address (None: the --coordinator one) -> (port, log, process)
+    for bind in (None, "127.0.0.2"):
+        port = free_port()
+        extra = ["--init-timeout", "8"] + (["--bind", f"{bind}:{port}"] if bind else [])
+        log = tmp_path / f"process-0-bind-{bind}.txt"
+        process = start(command(tmp_path / f"run-{bind}", port, 0, 2, *extra), log)
+        coordinators[bind] = (port, log, process)
+    lone_log = tmp_path / "process-1.txt"
     started = time.monotonic()
-    cmd = command(tmp_path / "run", free_port(), 1, 2, "--init-timeout", "8")
-    code, lines = finish(start(cmd, log), log, STARTUP_S + 40)
-    assert code == 1 and time.monotonic() - started < STARTUP_S + 40
-    line = one_clean_line(lines)
+    lone_cmd = command(tmp_path / "run-lone", free_port(), 1, 2, "--init-timeout", "8")
+    lone = start(lone_cmd, lone_log)
+    try:
+        seen: dict[str | None, set[str]] = {bind: set() for bind in coordinators}
+        deadline = time.monotonic() + STARTUP_S
+        while time.monotonic() < deadline:
+            waiting = [
+                b for b, (_, _, p) in coordinators.items() if not seen[b] and p.poll() is None
+            ]
+            if not waiting:
+                break
+            for bind in waiting:
+                seen[bind] = listeners(coordinators[bind][0])
+            time.sleep(0.1)
+        for bind in coordinators:
+            want = {ipaddress.ip_address(bind or "127.0.0.1")}
+            got = {ipaddress.ip_address(a) for a in seen[bind]}
+            got = {a.ipv4_mapped or a if a.version == 6 else a for a in got}
+            assert got == want, f"listening on {seen[bind]} (want only {want})"
+    finally:
+        try:
+            ends = {
+                b: finish(p, log, STARTUP_S + 8 + 30) for b, (_, log, p) in coordinators.items()
+            }
+            lone_code, lone_lines = finish(lone, lone_log, STARTUP_S + 40)
+        finally:  # a failed finish leaves no process of the others behind
+            for process in [*(p for _, _, p in coordinators.values()), lone]:
+                if process.poll() is None:
+                    os.killpg(process.pid, signal.SIGKILL)
+                    process.wait()
+    for code, lines in ends.values():
+        assert code == 1
+        line = one_clean_line(lines)
+        assert line.startswith("error: process 0 of 2: not all 2 processes joined the coordinator")
+        assert "within 8 s (--init-timeout)" in line
+    assert lone_code == 1 and time.monotonic() - started < STARTUP_S + 40
+    line = one_clean_line(lone_lines)
     assert line.startswith("error: process 1 of 2: not all 2 processes joined")
 
 
