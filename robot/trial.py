@@ -27,6 +27,7 @@ import numpy as np
 from render.objects import MAX_GRASP_WIDTH
 from robot.baselines import Candidate
 from robot.execution import check_grasp, execute_grasp
+from robot.ik import WholeBodyIK
 from robot.methods import Observation
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
@@ -37,7 +38,9 @@ DEFAULT_MAX_CANDIDATES = 10
 
 @dataclass
 class TrialRecord:
-    """What one trial did, JSON-ready (metres, seconds, camera/world frames as named)."""
+    """What one trial did, JSON-ready (metres, seconds, camera/world frames as named);
+    ``ik_ms``: the wall time of each whole-body IK solve (``WholeBodyIK.solve_all``) of the
+    trial, milliseconds."""
 
     trial_id: str
     method: str
@@ -57,6 +60,7 @@ class TrialRecord:
     lifted_m: float | None = None
     detail: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
+    ik_ms: list[float] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -66,7 +70,7 @@ RETREATS_M = (0.0, 0.003, 0.006, 0.01)  # how far a colliding grasp may back off
 
 
 def feasible_pose(
-    scene: Scene, T_world_camera: np.ndarray, candidate: Candidate
+    scene: Scene, T_world_camera: np.ndarray, candidate: Candidate, ik: WholeBodyIK | None = None
 ) -> tuple[np.ndarray, str | None]:
     """(T_cam_grasp, None) of the candidate, or of it backed off up to 1 cm along its approach
     when only that clears the table and object (fingertips a few millimetres too deep, as a
@@ -75,7 +79,7 @@ def feasible_pose(
     for retreat in RETREATS_M:
         T_cam = candidate.T_cam_grasp.copy()
         T_cam[:3, 3] -= retreat * T_cam[:3, 2]
-        reason = check_grasp(scene, T_world_camera @ T_cam, candidate.width)
+        reason = check_grasp(scene, T_world_camera @ T_cam, candidate.width, ik=ik)
         if reason is None:
             return T_cam, None
         first = first or reason
@@ -136,6 +140,7 @@ def run_trial(
         "error",
         seconds=seconds,
     )
+    ik = WholeBodyIK(scene.model, scene.hsr)
     try:
         scene.reset(seed)
         tick("reset")
@@ -166,7 +171,7 @@ def run_trial(
             if candidate.width > MAX_GRASP_WIDTH:
                 first_reason = first_reason or "too-wide"
                 continue
-            T_cam, reason = feasible_pose(scene, T_world_camera, candidate)
+            T_cam, reason = feasible_pose(scene, T_world_camera, candidate, ik)
             if reason is None:
                 chosen = Candidate(T_cam, candidate.width, candidate.score, candidate.kind)
                 break
@@ -178,7 +183,7 @@ def run_trial(
             return record
         T_world, width = T_world_camera @ chosen.T_cam_grasp, float(chosen.width)
         record.T_world_grasp, record.width = T_world.tolist(), width
-        outcome = execute_grasp(scene, T_world, width, observer=observer)
+        outcome = execute_grasp(scene, T_world, width, ik=ik, observer=observer)
         tick("execute")
         record.success, record.reason = outcome.success, outcome.reason
         record.finger_gap_m, record.lifted_m = outcome.finger_gap_m, outcome.lifted_m
@@ -188,4 +193,6 @@ def run_trial(
     except Exception as error:  # a trial that fails inside is a failure, never a crash
         record.success, record.reason = False, "error"
         record.detail = f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=3)}"
+    finally:
+        record.ik_ms = [round(ms, 3) for ms in ik.solve_ms]
     return record

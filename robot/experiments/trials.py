@@ -160,11 +160,13 @@ def run_trials(
         log.records[f"{o.object_id}/{p}"] for o in targets for p in range(config.poses_per_object)
     ]
     table = success_table(records)
+    ik_ms = [ms for r in records for ms in r.get("ik_ms", [])]  # each IK solve of the run
     summary = {
         "method": method_name,
         **table,
         "trials_per_min": 60.0 * ran / elapsed if ran else None,
         "stage_seconds": stage_medians(records),
+        "ik_ms_median": round(float(np.median(ik_ms)), 3) if ik_ms else None,
         "records": str(log.path),
     }
     if video is not None and frames:
