@@ -278,7 +278,9 @@ def test_point_tree_finds_the_nearest_point_strictly_within_the_radius_as_a_kd_t
 def test_icps_on_one_shared_tree_are_open3ds_icps_each_on_its_own(mug_views):
     """Open3D's registration_icp (a tree of the target built by every call) and PointTree.icp
     (one tree for all) on the same real surfaces: the same transform (to float64 rounding of
-    the sums, which Open3D's threads order differently) and the same fitness."""
+    the sums, which Open3D's threads order differently) and the same fitness, also where the
+    matches are two points or a line (a rank-deficient fit: Eigen's Jacobi SVD, not LAPACK's,
+    picks Open3D's rotation among the equally good ones)."""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
@@ -297,7 +299,8 @@ def test_icps_on_one_shared_tree_are_open3ds_icps_each_on_its_own(mug_views):
             pose(R, target.mean(axis=0) - R @ other.mean(axis=0) + rng.normal(0, 0.004, 3))
         )
     starts.append(pose(np.eye(3), [1.0, 0.0, 0.0]))  # nothing within reach: init, fitness 0
-    sources = [other, other[::7], target[other.shape[0] % 5 :: 3]]
+    line = target[:1] + np.linspace(0, 0.02, 9)[:, None] * [1.0, 0.5, 0.0]  # matches on a line
+    sources = [other, other[::7], target[other.shape[0] % 5 :: 3], target[:2] + 0.001, line]
     fitnesses = []
     for source in sources:
         for init in starts:

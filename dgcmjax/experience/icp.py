@@ -150,9 +150,92 @@ def _match(moved, points, start, end, dim, split, left, right, box, r2, index, s
 
 
 @_kernel
+def _rotate(M: np.ndarray, p: int, q: int, c: float, s: float, rows: bool) -> None:
+    """Eigen's ``apply_rotation_in_the_plane`` on rows (or columns) p and q of a 3 x 3 ``M``:
+    x <- c x + s y, y <- -s x + c y."""
+    if c == 1.0 and s == 0.0:
+        return
+    for i in range(3):
+        x, y = (M[p, i], M[q, i]) if rows else (M[i, p], M[i, q])
+        if rows:
+            M[p, i], M[q, i] = c * x + s * y, -s * x + c * y
+        else:
+            M[i, p], M[i, q] = c * x + s * y, -s * x + c * y
+
+
+@_kernel
+def _jacobi_svd(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(U, singular values, V) of a 3 x 3 ``A = U diag(s) V^T`` by Eigen's two-sided Jacobi SVD
+    (``Eigen::JacobiSVD``, which Open3D's Umeyama step calls), step for step: where the
+    cross-covariance is rank-deficient (matches on a line) LAPACK picks other, equally
+    least-squares, singular vectors, and so another rotation than Open3D's."""
+    tiny = 2.2250738585072014e-308  # numeric_limits<double>::min()
+    precision = 2.0 * 2.220446049250313e-16
+    scale = np.abs(A).max()
+    if scale == 0.0:
+        scale = 1.0
+    W = A / scale
+    U, V = np.eye(3), np.eye(3)
+    max_diag = max(abs(W[0, 0]), abs(W[1, 1]), abs(W[2, 2]))
+    finished = False
+    while not finished:
+        finished = True
+        for p in range(1, 3):
+            for q in range(p):
+                threshold = max(tiny, precision * max_diag)
+                if abs(W[p, q]) > threshold or abs(W[q, p]) > threshold:
+                    finished = False
+                    m00, m01, m10, m11 = W[p, p], W[p, q], W[q, p], W[q, q]
+                    t, d = m00 + m11, m10 - m01
+                    if abs(d) < tiny:
+                        c1, s1 = 1.0, 0.0
+                    else:
+                        u = t / d
+                        tmp = np.sqrt(1.0 + u * u)
+                        c1, s1 = u / tmp, 1.0 / tmp
+                    n00, n01 = c1 * m00 + s1 * m10, c1 * m01 + s1 * m11
+                    n11 = -s1 * m01 + c1 * m11
+                    if 2.0 * abs(n01) < tiny:
+                        cr, sr = 1.0, 0.0
+                    else:
+                        tau = (n00 - n11) / (2.0 * abs(n01))
+                        w = np.sqrt(tau * tau + 1.0)
+                        tt = 1.0 / (tau + w) if tau > 0 else 1.0 / (tau - w)
+                        sign_t = 1.0 if tt > 0 else -1.0
+                        nn = 1.0 / np.sqrt(tt * tt + 1.0)
+                        cr, sr = nn, -sign_t * (n01 / abs(n01)) * abs(tt) * nn
+                    cl, sl = c1 * cr + s1 * sr, s1 * cr - c1 * sr  # rot1 * j_right^T
+                    _rotate(W, p, q, cl, sl, True)
+                    _rotate(U, p, q, cl, sl, False)
+                    _rotate(W, p, q, cr, -sr, False)
+                    _rotate(V, p, q, cr, -sr, False)
+                    max_diag = max(max_diag, abs(W[p, p]), abs(W[q, q]))
+    sv = np.empty(3)
+    for i in range(3):
+        sv[i] = abs(W[i, i])
+        if W[i, i] < 0:
+            U[:, i] = -U[:, i]
+    sv *= scale
+    for i in range(3):  # descending, by Eigen's swaps
+        pos = i
+        for j in range(i + 1, 3):
+            if sv[j] > sv[pos]:
+                pos = j
+        if sv[pos] == 0.0:
+            break
+        if pos != i:
+            sv[i], sv[pos] = sv[pos], sv[i]
+            for r in range(3):
+                U[r, i], U[r, pos] = U[r, pos], U[r, i]
+                V[r, i], V[r, pos] = V[r, pos], V[r, i]
+    return U, sv, V
+
+
+@_kernel
 def _umeyama(moved: np.ndarray, points: np.ndarray, index: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform best taking the matched ``moved`` points onto their ``points``
-    (Umeyama without scale, as Eigen's); identity when nothing is matched."""
+    (Eigen's ``umeyama`` without scale, as Open3D's point-to-point step: means as sums times
+    1 / n, the cross-covariance's SVD by :func:`_jacobi_svd`); identity when nothing matched."""
     T = np.eye(4)
     n = 0
     ms, mt = np.zeros(3), np.zeros(3)
@@ -165,8 +248,9 @@ def _umeyama(moved: np.ndarray, points: np.ndarray, index: np.ndarray) -> np.nda
                 mt[a] += points[j, a]
     if n == 0:
         return T
-    ms /= n
-    mt /= n
+    one_over_n = 1.0 / n
+    ms *= one_over_n
+    mt *= one_over_n
     sigma = np.zeros((3, 3))
     for i in range(moved.shape[0]):
         j = index[i]
@@ -175,11 +259,11 @@ def _umeyama(moved: np.ndarray, points: np.ndarray, index: np.ndarray) -> np.nda
                 t = points[j, a] - mt[a]
                 for b in range(3):
                     sigma[a, b] += t * (moved[i, b] - ms[b])
-    u, _, vt = np.linalg.svd(sigma / n)
+    u, _, v = _jacobi_svd(sigma * one_over_n)
     s = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+    if np.linalg.det(u) * np.linalg.det(v) < 0:
         s[2, 2] = -1.0
-    R = u @ s @ vt
+    R = u @ s @ v.T
     T[:3, :3] = R
     T[:3, 3] = mt - R @ ms
     return T
