@@ -9,7 +9,8 @@ which of two equidistant points it names).
 :meth:`PointTree.icp` is Open3D's ``registration_icp`` with
 ``TransformationEstimationPointToPoint()`` and ``ICPConvergenceCriteria(max_iteration=30)``, step
 for step: match each moved source point to its nearest target strictly within the distance; fit
-the update by Umeyama's method without scale on the matches (identity when there are none); apply
+the update by Umeyama's method without scale on the matches (Eigen's, with its Jacobi SVD, whose
+choice settles the rotation when the matches lie on a line; identity when there are none); apply
 it to the transform and to the moved points; stop after ``max_iteration`` updates or once fitness
 and inlier RMSE both changed by less than 1e-6. An iteration's search starts from the point each
 source point matched before (a bound, not an answer: any nearer point still wins).
