@@ -10,6 +10,8 @@
         --out runs/trials --json offline.json
     python evaluate.py semantic --config configs/trials/paper.py \\
         --json semantic.json
+    python evaluate.py clutter --config configs/trials/clutter.py --method dgcm \\
+        --out runs/clutter --json clutter-dgcm.json [--objects can,mug] [--video scene.gif]
 
 Methods: dgcm, antipodal, heightmap, fused (robot/methods.py), or your own function,
 ``--method PATH.py:FUNCTION`` or ``package.module:FUNCTION`` (robot/user_method.py; the example
@@ -17,6 +19,8 @@ examples/own_method.py), named FUNCTION. Trial records are appended to
 ``OUT/trials-<method>.jsonl`` as they finish; running again resumes. The experience database
 (annotated views of non-target instances) is built once in ``OUT/experiences``. ``--view`` then
 replays the log's trials (robot, object, chosen grasp, outcome) in the browser until Ctrl-C.
+``clutter`` removes objects from pile and packed scenes (robot/clutter/), its episodes appended
+to ``OUT/clutter-<method>-<segmentation>.jsonl``.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from dgcmjax.viewer.server import DEFAULT_HOST, DEFAULT_PORT
 from robot.methods import METHODS
 
 PAPER_TRIALS = Path(configs.__file__).parent / "trials" / "paper.py"  # the paper's protocol
+CLUTTER_TRIALS = PAPER_TRIALS.with_name("clutter.py")  # the clutter-removal benchmark
 
 
 def parser() -> argparse.ArgumentParser:
@@ -44,9 +49,10 @@ def parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = p.add_subparsers(dest="command", required=True)
-    for name in ("trials", "incremental", "offline", "semantic"):
+    for name in ("trials", "incremental", "offline", "semantic", "clutter"):
         s = sub.add_parser(name)
-        s.add_argument("--config", default=str(PAPER_TRIALS))
+        clutter = name == "clutter"
+        s.add_argument("--config", default=str(CLUTTER_TRIALS if clutter else PAPER_TRIALS))
         if name == "semantic":
             s.add_argument(
                 "--model",
@@ -57,8 +63,12 @@ def parser() -> argparse.ArgumentParser:
             s.add_argument(
                 "--model", default=str(BUNDLED_MODEL), help="model file (default: the bundled one)"
             )
-        s.add_argument("--out", default="runs/trials")
+        s.add_argument("--out", default="runs/clutter" if clutter else "runs/trials")
         s.add_argument("--json", default=None, help="where to write the summary")
+        if clutter:
+            s.add_argument("--method", required=True, help="as trials' --method")
+            s.add_argument("--objects", default=None, help="class names or PATH:CLASS items")
+            s.add_argument("--video", default=None, help="a GIF of the first scene run")
         if name == "trials":
             s.add_argument(
                 "--method",
@@ -99,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if args.command == "trials":
+    if args.command in ("trials", "clutter"):
         try:
             args.method = method_name(args.method)
         except ValueError as error:
@@ -170,6 +180,19 @@ def run_command(args: argparse.Namespace, config: ml_collections.ConfigDict, out
     elif args.command == "incremental":
         summary = run_incremental(config, args.model, out)
         print(json.dumps({k: v for k, v in summary.items() if k != "objects"}, indent=1))
+    elif args.command == "clutter":
+        from robot.clutter.benchmark import check_config, run_clutter
+        from robot.clutter.metrics import format_clutter
+
+        summary = run_clutter(
+            config,
+            args.method,
+            out,
+            args.model,
+            args.objects,
+            Path(args.video) if args.video else None,
+        )
+        print(format_clutter(summary, check_config(config)))
     elif args.command == "offline":
         summary = run_offline(config, args.model, out)
         print(json.dumps(summary["accuracy"], indent=1))
