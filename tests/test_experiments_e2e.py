@@ -87,6 +87,7 @@ def test_incremental_stores_successes_and_switches_to_experience_when_near(tmp_p
     )
     out, summary_path = tmp_path / "incremental", tmp_path / "incremental.json"
     flags = ["--config.incremental_attempts=2", "--config.experience_grasps=top"]
+    flags.append("--config.learn_from_failures=False")  # only successes are stored
     run("incremental", "--out", str(out), "--json", str(summary_path), *flags)
     summary = json.loads(summary_path.read_text())
     (object_id,) = summary["objects"]
