@@ -156,7 +156,7 @@ def benchmark_at(ref: str) -> dict:
         cmd = [sys.executable, "-c", code, str(out), str(Path(__file__).resolve())]
         subprocess.run(cmd, cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
         report = json.loads(out.read_text())
-    return {"commit": commit[:12], **report}
+    return {**report, "commit": commit[:12]}  # the worktree's, not the checkout's HEAD
 
 
 def main(argv: list[str] | None = None) -> int:
