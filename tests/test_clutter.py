@@ -214,7 +214,9 @@ def _record(kind: str, objects: int, outcomes: list[bool], removed: int) -> dict
 
 def test_gsr_and_dr_are_counted_over_attempts_and_objects():
     rows = [_record("pile", 3, [True, False, True, True], 3), _record("pile", 2, [False, False], 0)]
-    table = clutter_table(rows)
+    unlaid = _record("pile", 4, [], 0) | {"ended": "error"}  # no layout held: counted apart
+    table = clutter_table([*rows, unlaid])
+    assert table["not_laid_out"] == 1
     assert table["gsr"] == pytest.approx(3 / 6) and table["dr"] == pytest.approx(3 / 5)
     assert (table["scenes"], table["attempts"], table["removed"]) == (2, 6, 3)
     assert table["ends"] == {"clear": 1, "failures": 1} and table["failures"] == {"missed": 3}

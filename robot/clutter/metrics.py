@@ -13,9 +13,12 @@ import numpy as np
 
 def clutter_table(records: Iterable[dict]) -> dict:
     """{"gsr", "dr", "scenes", "attempts", "successes", "objects", "removed", "fell", "ends":
-    {END: scenes}, "failures": {REASON: attempts}} of episode records (``EpisodeRecord``
-    rows); rates are 0.0 when there is nothing to divide."""
-    rows = list(records)
+    {END: scenes}, "failures": {REASON: attempts}, "not_laid_out"} of episode records
+    (``EpisodeRecord`` rows); rates are 0.0 when there is nothing to divide. A scene that could
+    not be laid out (ended 'error' before any attempt; the same scene for every method) counts
+    in ``not_laid_out`` only."""
+    every = list(records)
+    rows = [r for r in every if r["attempts"] or r["ended"] != "error"]
     attempts = [a for r in rows for a in r["attempts"]]
     successes = sum(bool(a["success"]) for a in attempts)
     objects = sum(len(r["objects"]) for r in rows)
@@ -31,6 +34,7 @@ def clutter_table(records: Iterable[dict]) -> dict:
         "fell": sum(len(r["fell"]) for r in rows),
         "ends": dict(Counter(r["ended"] for r in rows)),
         "failures": dict(Counter(a["reason"] for a in attempts if not a["success"])),
+        "not_laid_out": len(every) - len(rows),
     }
 
 
