@@ -140,9 +140,9 @@ def _git(*args: str) -> str:
     return done.stdout.strip()
 
 
-def benchmark_at(ref: str) -> dict:
-    """:func:`benchmark` of the solver at git commit ``ref``, in a subprocess on a worktree."""
-    commit = _git("rev-parse", "--verify", f"{ref}^{{commit}}")
+def benchmark_at(commit: str) -> dict:
+    """:func:`benchmark` of the solver at git ``commit`` (full hash), in a subprocess on a
+    worktree."""
     tree = Path(tempfile.gettempdir()) / f"ik-bench-{commit[:12]}"
     if not tree.exists():
         _git("worktree", "add", "--detach", str(tree), commit)
@@ -168,13 +168,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="write the report here")
     parser.add_argument("--before", default=None, metavar="REF", help="also bench commit REF")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    report = {"commit": _git("rev-parse", "--short=12", "HEAD"), **benchmark()}
     if args.before:
         try:
-            before = benchmark_at(args.before)
-        except (RuntimeError, subprocess.CalledProcessError) as error:
-            print(f"ik_bench: --before {args.before}: {error} (give a commit of this repository)")
+            commit = _git("rev-parse", "--verify", f"{args.before}^{{commit}}")
+        except RuntimeError as error:
+            print(
+                f"ik_bench: --before {args.before}: {error} (give a commit of this repository)",
+                file=sys.stderr,
+            )
             return 2
+    report = {"commit": _git("rev-parse", "--short=12", "HEAD"), **benchmark()}
+    if args.before:
+        before = benchmark_at(commit)
         report = {
             "after": report,
             "before": before,
