@@ -55,6 +55,12 @@ def _pick(key: Array, count: Array) -> Array:
     return jax.random.randint(key, (), 0, jnp.maximum(count, 1))
 
 
+def _times(points: Array, R: Array) -> Array:
+    """``points @ R`` for (..., 3) points and a (3, 3) R, as three multiply-adds a coordinate:
+    elementwise work that fuses with its neighbours, where a batched 3 x 3 dot does not."""
+    return points[..., 0:1] * R[0] + points[..., 1:2] * R[1] + points[..., 2:3] * R[2]
+
+
 def decode_view(views: Views, v: Array, recipe: PairRecipe) -> dict[str, Array]:
     """Images of view ``v``: normals, VD-NOC, canonical coordinates (S, S, 3) and the mask."""
     S = recipe.crop_size
@@ -70,7 +76,7 @@ def decode_view(views: Views, v: Array, recipe: PairRecipe) -> dict[str, Array]:
     flip = jnp.array([1.0, 1.0, -1.0], jnp.float32)
     vdnoc = (points - views["center"][v]) / views["extent"][v] * flip
     pose = views["pose"][v]
-    canonical = ((points - pose[:, 3]) @ pose[:, :3]) / views["scale"][v]
+    canonical = _times(points - pose[:, 3], pose[:, :3]) / views["scale"][v]
     return {
         "normals": jnp.where(m, views["normals_q"][v].astype(jnp.float32) / 127.0, 0.0),
         "vdnoc": jnp.where(m, vdnoc, 0.0),
@@ -82,7 +88,7 @@ def decode_view(views: Views, v: Array, recipe: PairRecipe) -> dict[str, Array]:
 def target(views: Views, i: dict[str, Array], e: Array) -> Array:
     """V_{i;e} (S, S, 3): i's canonical coordinates through e's pose, scale and normalisation."""
     pose = views["pose"][e]
-    X_e = (i["canonical"] * views["scale"][e]) @ pose[:, :3].T + pose[:, 3]
+    X_e = _times(i["canonical"] * views["scale"][e], pose[:, :3].T) + pose[:, 3]
     flip = jnp.array([1.0, 1.0, -1.0], jnp.float32)
     v = (X_e - views["center"][e]) / views["extent"][e] * flip
     return jnp.where(i["mask"][..., None], v, 0.0)
