@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from render.objects import make_procedural
+from render.preprocess import PreprocessError
 from robot.clutter import benchmark
 from robot.clutter.episode import Attempt, EpisodeRecord, episode_end, run_attempts, run_episode
 from robot.clutter.layout import footprint, in_area, upright_deg
@@ -198,6 +199,18 @@ def test_a_method_that_proposes_nothing_fails_twice_and_ends_the_episode(objects
     assert record.ended == "failures" and len(record.attempts) == 2
     assert all(a["reason"] == "no-proposal" and a["clusters"] >= 1 for a in record.attempts)
     assert record.removed == [] and scene.in_scene.all()
+
+
+class TooSparse(ProposesNothing):
+    def propose(self, observation, rng) -> Proposals:
+        raise PreprocessError("only 12 object pixels with valid depth in the crop")
+
+
+def test_a_cluster_too_sparse_for_the_method_is_passed_over_not_an_error(scene):
+    scene.kind = "packed"
+    record = EpisodeRecord("packed/0", "sparse", "packed", 0, 3, "depth", [], [])
+    run_episode(scene, TooSparse(), record)
+    assert [a["reason"] for a in record.attempts] == ["no-proposal", "no-proposal"]
 
 
 def _record(kind: str, objects: int, outcomes: list[bool], removed: int) -> dict:

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from render.objects import MAX_GRASP_WIDTH
+from render.preprocess import PreprocessError
 from robot.baselines import Candidate
 from robot.clutter.perception import segment_scene, topmost_first
 from robot.clutter.scene import ClutterScene
@@ -151,7 +152,11 @@ def proposal_sets(
         yield None, whole_scene(depth, K, masks, T_world_camera, np.random.default_rng(seed))
         return
     for place, cluster in enumerate(clusters):
-        yield place, method.propose(Observation(depth, K, cluster), np.random.default_rng(seed))
+        try:
+            proposals = method.propose(Observation(depth, K, cluster), np.random.default_rng(seed))
+        except PreprocessError:  # a cluster too sparse for the method's crop: the next one
+            proposals = Proposals([], source=getattr(method, "name", ""))
+        yield place, proposals
 
 
 def attempt_grasp(
