@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from dgcmjax.experience.failures import FailureMemory
+from dgcmjax.experience.failures import FailureMemory, tried_last
 from robot.methods import Observation, Proposals
 
 
@@ -56,8 +56,8 @@ class FailureAware:
             seg = observation.segmentation
             failures = self.memory.carried(observation.depth, seg.mask, observation.K)
         bad = self.memory.rejected([c.T_cam_grasp for c in proposals.candidates], failures)
-        kept = [c for c, b in zip(proposals.candidates, bad, strict=True) if not b]
-        demoted = [c for c, b in zip(proposals.candidates, bad, strict=True) if b]
-        self.last_rejected = len(demoted)
+        self.last_rejected = sum(bad)
         timings = {**proposals.timings_ms, "failures": (time.perf_counter() - start) * 1e3}
-        return replace(proposals, candidates=kept + demoted, timings_ms=timings)
+        return replace(
+            proposals, candidates=tried_last(proposals.candidates, bad), timings_ms=timings
+        )

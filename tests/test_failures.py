@@ -14,7 +14,7 @@ import pytest
 from conftest import BUNDLED_MODEL
 from test_experience_db import FINGERPRINT, D, S, random_group
 
-from dgcmjax.commands import experience_db, remember
+from dgcmjax.commands import experience_db, propose, remember
 from dgcmjax.experience.database import ExperienceDB
 from dgcmjax.experience.database.rows import encode_group
 from dgcmjax.experience.failures import (
@@ -226,6 +226,45 @@ def test_remember_outcome_failed_round_trip_through_the_cli(tmp_path, can_views,
     with pytest.raises(SystemExit) as e:
         remember.main([*args, "--outcome", "maybe"])
     assert e.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_propose_lists_a_grasp_that_repeats_a_stored_failure_last_and_marks_it(
+    tmp_path, can_views, capsys
+):
+    """The propose command: with the view's grasp stored as a success, its proposal is first and
+    unmarked; once the same grasp on the same view is also stored as failed, that proposal is
+    marked ``repeats_failure`` and listed behind every other."""
+    view = can_views[1]
+    np.save(tmp_path / "depth.npy", view.depth)
+    np.save(tmp_path / "mask.npy", view.mask)
+    grasp = {"T_cam_grasp": view.T_cam_grasp.tolist(), "width": view.width}
+    (tmp_path / "grasp.json").write_text(json.dumps(grasp))
+    K = HSR_HEAD
+    db, out = tmp_path / "db", tmp_path / "grasps.json"
+    query = [
+        *("--model", str(BUNDLED_MODEL), "--db", str(db)),
+        *("--depth", str(tmp_path / "depth.npy"), "--mask", str(tmp_path / "mask.npy")),
+        *("--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}"),
+    ]
+    store = [*query, "--grasp", str(tmp_path / "grasp.json"), "--class-name", "can"]
+
+    def repeated_grasp() -> list[bool]:
+        assert propose.main([*query, "--json", str(out)]) == 0
+        grasps = json.loads(out.read_text())["grasps"]
+        near = [
+            np.linalg.norm(np.asarray(g["T_cam_grasp"])[:3, 3] - view.T_cam_grasp[:3, 3]) < 0.01
+            for g in grasps
+        ]
+        assert any(near), "the stored grasp was not proposed back on its own view"
+        flags = [g["repeats_failure"] for g in grasps]
+        assert flags == sorted(flags)  # the repeats come last
+        return [f for f, n in zip(flags, near, strict=True) if n]
+
+    assert remember.main(store) == 0
+    assert not any(repeated_grasp())
+    assert remember.main([*store, "--outcome", "failed"]) == 0
+    assert all(repeated_grasp())
+    capsys.readouterr()
 
 
 # --------------------------------------------------------------------------- schema 1

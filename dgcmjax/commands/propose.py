@@ -8,13 +8,16 @@ Inputs: depth as ``.npy`` (float metres, or integer millimetres) or a 16-bit ``.
 resolution; intrinsics of the depth image in pixels. Output JSON: the clustered grasps, best first
 (``T_cam_grasp`` 4x4 in the camera frame, OpenCV axes, metres; gripper z = approach, x = closing),
 every transferred proposal with the experience it came from, the experiences that gave none and
-why, the nearest experiences, and the time per stage. Build a database with
+why, the nearest experiences, and the time per stage. A grasp that repeats a failed attempt stored
+in the database (``remember --outcome failed``) is listed after the others, marked
+``"repeats_failure": true``. Build a database with
 ``python -m dgcmjax.commands.experience_db`` (``list``, ``export``, ``import``) or the Python API.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,6 +34,15 @@ def _roi_points(points: np.ndarray, roi: np.ndarray | None) -> list[list[float]]
     if roi is None:
         return []
     return np.round(points[roi], 4).tolist()
+
+
+def failed_repeats(
+    result, memory, depth: np.ndarray, mask: np.ndarray, K: np.ndarray
+) -> list[bool]:
+    """For each of ``result``'s clustered grasps, whether it repeats a failed attempt stored in
+    the database (:class:`dgcmjax.experience.failures.FailureMemory`, carried onto this view)."""
+    failures = memory.carried(depth, mask, K) if result.clusters else []
+    return memory.rejected([c.T_cam_grasp for c in result.clusters], failures)
 
 
 def result_json(result) -> dict:
@@ -124,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from dgcmjax.experience.database import ExperienceDB, ExperienceDBError
+    from dgcmjax.experience.failures import FailureMemory, tried_last
     from dgcmjax.experience.proposer import GraspProposer
     from dgcmjax.network.loading import load_model, model_fingerprint
     from dgcmjax.network.numpy_model import ModelFileError
@@ -138,10 +151,14 @@ def main(argv: list[str] | None = None) -> int:
             args.db, model_fingerprint=model_fingerprint(args.model), readonly=True
         ) as db:
             result = GraspProposer(model, db, k=args.k).propose(depth, mask, K)
+            repeats = failed_repeats(result, FailureMemory(model, db), depth, mask, K)
     except (InputFileError, PreprocessError, ModelFileError, ExperienceDBError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    result = dataclasses.replace(result, clusters=tried_last(result.clusters, repeats))
     summary = {"model": str(args.model), "db": str(args.db), **result_json(result)}
+    for grasp, repeat in zip(summary["grasps"], tried_last(repeats, repeats), strict=True):
+        grasp["repeats_failure"] = repeat
     summary["query"] = {  # what python -m dgcmjax.commands.view needs to show the input in 3D
         "depth": str(Path(args.depth).resolve()),
         "mask": str(Path(args.mask).resolve()),

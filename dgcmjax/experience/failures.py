@@ -58,6 +58,13 @@ def rejected(
     return [any(matches(T, f, distance_m, angle_deg) for f in failures) for T in grasps]
 
 
+def tried_last(items: Sequence, flags: Sequence[bool]) -> list:
+    """``items`` with those flagged (repeats of a failure) moved behind the others, each part in
+    its own order."""
+    pairs = list(zip(items, flags, strict=True))
+    return [x for x, bad in pairs if not bad] + [x for x, bad in pairs if bad]
+
+
 def neighbouring(
     carried: Sequence[GraspProposal], max_distance: float = FAILURE_DISTANCE
 ) -> list[np.ndarray]:
