@@ -189,21 +189,28 @@ def test_a_stored_failure_rejects_its_own_grasp_and_keeps_a_distant_one(tmp_path
     db.close()
 
 
+def view_files(directory, view, db) -> list[str]:
+    """The view's depth, mask and grasp written to files in ``directory`` (depth.npy, mask.npy,
+    grasp.json), and the model, database, image and intrinsics flags that name them."""
+    np.save(directory / "depth.npy", view.depth)
+    np.save(directory / "mask.npy", view.mask)
+    grasp = {"T_cam_grasp": view.T_cam_grasp.tolist(), "width": view.width}
+    (directory / "grasp.json").write_text(json.dumps(grasp))
+    K = HSR_HEAD
+    return [
+        *("--model", str(BUNDLED_MODEL), "--db", str(db)),
+        *("--depth", str(directory / "depth.npy"), "--mask", str(directory / "mask.npy")),
+        *("--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}"),
+    ]
+
+
 def test_remember_outcome_failed_round_trip_through_the_cli(tmp_path, can_views, capsys):
     """remember --outcome failed stores a failed group: list shows it, transfer retrieval skips
     it, export and import keep it failed; the default stays succeeded; a bad outcome exits 2."""
     view = can_views[1]
-    np.save(tmp_path / "depth.npy", view.depth)
-    np.save(tmp_path / "mask.npy", view.mask)
-    grasp = {"T_cam_grasp": view.T_cam_grasp.tolist(), "width": view.width}
-    (tmp_path / "grasp.json").write_text(json.dumps(grasp))
-    K = HSR_HEAD
     db = tmp_path / "db"
-    args = [
-        *("--model", str(BUNDLED_MODEL), "--db", str(db), "--grasp", str(tmp_path / "grasp.json")),
-        *("--depth", str(tmp_path / "depth.npy"), "--mask", str(tmp_path / "mask.npy")),
-        *("--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}", "--class-name", "can"),
-    ]
+    query = view_files(tmp_path, view, db)
+    args = [*query, "--grasp", str(tmp_path / "grasp.json"), "--class-name", "can"]
     assert remember.main([*args, "--outcome", "failed"]) == 0
     assert "failed" in capsys.readouterr().out
     assert remember.main(args) == 0
@@ -235,17 +242,8 @@ def test_propose_lists_a_grasp_that_repeats_a_stored_failure_last_and_marks_it(
     unmarked; once the same grasp on the same view is also stored as failed, that proposal is
     marked ``repeats_failure`` and listed behind every other."""
     view = can_views[1]
-    np.save(tmp_path / "depth.npy", view.depth)
-    np.save(tmp_path / "mask.npy", view.mask)
-    grasp = {"T_cam_grasp": view.T_cam_grasp.tolist(), "width": view.width}
-    (tmp_path / "grasp.json").write_text(json.dumps(grasp))
-    K = HSR_HEAD
     db, out = tmp_path / "db", tmp_path / "grasps.json"
-    query = [
-        *("--model", str(BUNDLED_MODEL), "--db", str(db)),
-        *("--depth", str(tmp_path / "depth.npy"), "--mask", str(tmp_path / "mask.npy")),
-        *("--intrinsics", f"{K.fx},{K.fy},{K.cx},{K.cy}"),
-    ]
+    query = view_files(tmp_path, view, db)
     store = [*query, "--grasp", str(tmp_path / "grasp.json"), "--class-name", "can"]
 
     def repeated_grasp() -> list[bool]:
