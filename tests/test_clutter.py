@@ -16,11 +16,12 @@ from render.objects import make_procedural
 from render.preprocess import PreprocessError
 from robot.clutter import benchmark
 from robot.clutter.episode import Attempt, EpisodeRecord, episode_end, run_attempts, run_episode
-from robot.clutter.layout import footprint, in_area, upright_deg
+from robot.clutter.layout import footprint, in_area, lay_out, upright_deg
 from robot.clutter.metrics import clutter_table, occlusion_table
 from robot.clutter.perception import segment_scene
 from robot.clutter.scene import ClutterScene
-from robot.methods import Proposals, make_method
+from robot.methods import make_method
+from robot.observation import Proposals
 from robot.segmentation import segment_clusters
 from robot.trial import observe
 
@@ -36,7 +37,7 @@ def objects():
 
 @pytest.fixture(scope="module")
 def scene(objects):
-    with ClutterScene(objects, "pile") as s:
+    with ClutterScene(objects, "pile", arrange=lay_out) as s:
         yield s
 
 
@@ -79,7 +80,9 @@ def test_scenes_are_the_same_for_a_seed_and_differ_between_seeds(objects, scene)
         scene.kind = kind
         scene.reset(11)
         first = _poses(scene)
-        with ClutterScene(objects, kind) as other:  # another process, another method: same
+        with ClutterScene(
+            objects, kind, arrange=lay_out
+        ) as other:  # another process, another method: same
             other.reset(11)
             np.testing.assert_allclose(_poses(other), first, atol=1e-9)
         scene.reset(12)

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from render.objects import ObjectModel
 from robot.clutter.episode import EpisodeRecord, run_episode
-from robot.clutter.layout import KINDS
+from robot.clutter.layout import KINDS, lay_out
 from robot.clutter.metrics import clutter_table, occlusion_table
 from robot.clutter.perception import SEGMENTATIONS
 from robot.clutter.scene import ClutterScene
@@ -163,7 +163,7 @@ def run_clutter(
                 bar.update(1)
                 continue
             film = video is not None and not frames
-            with ClutterScene(chosen, kind, tuple(config.area)) as scene:
+            with ClutterScene(chosen, kind, tuple(config.area), arrange=lay_out) as scene:
                 calls = iter(range(1 << 62))
 
                 def observer(phase: str, scene=scene, film=film, calls=calls) -> None:

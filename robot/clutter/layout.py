@@ -18,17 +18,14 @@ World frame: z up, metres; the area is centred on the table centre.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 from shapely.affinity import rotate, translate
 from shapely.geometry import MultiPoint, Polygon
 
+from robot.clutter.scene import ClutterScene
 from robot.scene import SettleError
-
-if TYPE_CHECKING:
-    from robot.clutter.scene import ClutterScene
 
 KINDS = ("pile", "packed")
 PILE_DROP_SHARE = 0.6  # the pile's drop points lie in this central share of the area's sides

@@ -5,13 +5,13 @@
 (``object_pose(k)``, ``object_height_above_table(k)``, ``object_sets()``) and default to its
 ``target``: the object an execution judges a push of (``aim`` picks the one nearest the grasp).
 ``object_geoms`` are every object's in the scene, so a grasp's hand is checked against them all
-(``robot.execution``). ``reset(seed)`` lays the scene out again (``robot/clutter/layout.py``:
-``pile`` or ``packed``). Units: metres, radians, seconds; poses (4, 4) ``T_world_obj``.
+(``robot.execution``). ``reset(seed)`` lays the scene out again with the ``arrange`` it was
+made with (``robot.clutter.layout.lay_out``: ``pile`` or ``packed``). Units: metres, radians, seconds; poses (4, 4) ``T_world_obj``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -32,6 +32,7 @@ class ClutterScene(Scene):
         objects: the objects, index k is body ``object_<k>``.
         kind: 'pile' or 'packed' (how ``reset`` lays them out). area: (x, y) side lengths of the
             square they are laid out in, centred on the table centre, metres.
+        arrange: ``arrange(scene, kind, seed)`` lays the objects out (``reset`` calls it).
         in_scene: (n,) bool, whether object k is on the table (not removed, not fallen off).
         target: the object ``object_pose()`` and ``object_height_above_table()`` mean.
     """
@@ -42,11 +43,14 @@ class ClutterScene(Scene):
         kind: str = "pile",
         area: tuple[float, float] = (0.3, 0.3),
         config: SceneConfig | None = None,
+        *,
+        arrange: Callable[[ClutterScene, str, int], None],
     ) -> None:
         if not objects:
             raise ValueError("a clutter scene needs at least one object")
         self.objects = list(objects)
         self.kind, self.area = kind, (float(area[0]), float(area[1]))
+        self.arrange = arrange
         self.config = config or SceneConfig()
         self._compile(*build_objects_spec(self.objects, self.config))
         m = self.model
@@ -210,16 +214,13 @@ class ClutterScene(Scene):
         return float(np.min(self.hulls[k] @ T[2, :3]) + T[2, 3] - self.table_top_z)
 
     def reset(self, seed: int) -> None:
-        """Lay the scene out for ``seed`` (``robot.clutter.layout.lay_out``: ``kind`` in
-        ``area``), the robot home.
+        """Lay the scene out for ``seed`` (``arrange``: ``kind`` in ``area``), the robot home.
 
         Raises:
             SettleError: no layout of these objects came to rest as the kind requires.
         """
-        from robot.clutter.layout import lay_out
-
         self.seed = int(seed)
-        lay_out(self, self.kind, self.seed)
+        self.arrange(self, self.kind, self.seed)
 
     # -- images --------------------------------------------------------------------------------
     def instance_masks(self) -> np.ndarray:
