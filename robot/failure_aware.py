@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from dgcmjax.experience.failures import FailureMemory, tried_last
-from robot.methods import Observation, Proposals
+from robot.observation import Observation, Proposals
 
 
 class FailureAware:

@@ -28,7 +28,7 @@ from render.objects import MAX_GRASP_WIDTH
 from robot.baselines import Candidate
 from robot.execution import check_grasp, execute_grasp
 from robot.ik import WholeBodyIK
-from robot.methods import Observation
+from robot.observation import Observation
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
 from robot.sensor import structured_light_depth

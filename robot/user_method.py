@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from robot.baselines import Candidate
-from robot.methods import Observation, Proposals
+from robot.observation import Observation, Proposals
 
 ARGUMENTS = ("depth", "K", "masks", "T_world_camera", "rng")  # what the function is called with
 KEYS = ("T_cam_grasp", "width", "score", "kind")  # what a returned grasp may hold

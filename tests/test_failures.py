@@ -34,7 +34,7 @@ from render.camera import HSR_HEAD
 from render.objects import make_procedural
 from robot.baselines import Candidate
 from robot.failure_aware import FailureAware
-from robot.methods import Observation, Proposals
+from robot.observation import Observation, Proposals
 from robot.segmentation import Segmentation
 
 FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 degrees about the approach: the fingers swapped

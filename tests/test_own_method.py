@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 from render.camera import pixel_rays
 from render.objects import make_procedural
 from robot import evaluate
-from robot.methods import Observation, make_method
+from robot.methods import make_method
+from robot.observation import Observation
 from robot.scene import Scene
 from robot.segmentation import Segmentation
 from robot.trial import run_trial

@@ -30,7 +30,7 @@ from robot.clutter.perception import segment_scene, topmost_first
 from robot.clutter.scene import ClutterScene
 from robot.execution import execute_grasp
 from robot.execution.contacts import held_object
-from robot.methods import Observation, Proposals
+from robot.observation import Observation, Proposals
 from robot.scene import SettleError
 from robot.segmentation import Segmentation, SegmentationError
 from robot.trial import feasible_pose, observe

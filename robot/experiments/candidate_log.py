@@ -20,7 +20,7 @@ import numpy as np
 from dgcmjax.experience.clustering import fuse_scores, is_near
 from render.objects import MAX_GRASP_WIDTH
 from robot.baselines import Candidate, pose_quality
-from robot.methods import Observation, Proposals
+from robot.observation import Observation, Proposals
 from robot.scene import Scene
 from robot.trial import TrialRecord, feasible_pose
 

@@ -26,7 +26,8 @@ from robot.experiments.records import (
     run_settings,
     settings_path,
 )
-from robot.methods import MODEL_METHODS, Observation, make_method
+from robot.methods import MODEL_METHODS, make_method
+from robot.observation import Observation
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
 from robot.trial import observe, run_trial
