@@ -22,7 +22,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dgcmjax.experience.record import Experience
-from dgcmjax.viewer import shapes
+from dgcmjax.viewer import fields, shapes
+from dgcmjax.viewer.fields import ViewInputError
 from render.camera import backproject
 
 if TYPE_CHECKING:
@@ -44,10 +45,6 @@ OVERVIEW = "clustered grasps and every experience"
 #: ``CAMERA_LOOK_OFFSET`` (towards the first experiences) from ``CAMERA_OFFSET`` away from there.
 CAMERA_LOOK_OFFSET = np.array([0.2, 0.0, 0.0])
 CAMERA_OFFSET = np.array([0.0, -0.5, 0.25])
-
-
-class ViewInputError(ValueError):
-    """A grasps.json (or what it names) the view cannot show; the message says what to fix."""
 
 
 @dataclass(frozen=True)
@@ -105,56 +102,6 @@ class ProposalView:
         return self.points[self.on_object].mean(axis=0)
 
 
-#: The largest id an experience can have (SQLite's INTEGER PRIMARY KEY is a signed 64-bit int).
-MAX_EXPERIENCE_ID = 2**63 - 1
-
-
-def _pose(value: Any, what: str) -> np.ndarray:
-    T = np.asarray(value, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ViewInputError(f"{what} is not a finite 4x4 pose")
-    return T
-
-
-def _number(value: Any, what: str, positive: bool = False) -> float:
-    """``value`` as a finite float (a JSON number, not a boolean); > 0 with ``positive``."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ViewInputError(f"{what} must be a number, got {str(value)[:40]!r}")
-    try:
-        x = float(value)
-    except OverflowError:
-        x = float("inf")
-    if not np.isfinite(x) or (positive and x <= 0):
-        raise ViewInputError(f"{what} must be a finite number{' > 0' if positive else ''}, got {x}")
-    return x
-
-
-def _points(value: Any, what: str) -> np.ndarray:
-    """``value`` as (N, 3) finite camera-frame points (metres); N may be 0."""
-    points = np.asarray(value, dtype=np.float64)
-    if points.size and (points.ndim != 2 or points.shape[1] != 3):
-        raise ViewInputError(f"{what} must be a list of [x, y, z] points, got shape {points.shape}")
-    if not np.isfinite(points).all():
-        raise ViewInputError(f"{what} holds NaN or infinite coordinates")
-    return points.reshape(-1, 3)
-
-
-def _experience_id(value: Any, what: str) -> int:
-    """``value`` as an experience id: an integer in 0..2**63 - 1 (a database row's id)."""
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_EXPERIENCE_ID:
-        raise ViewInputError(
-            f"{what} must be an experience id, an integer in 0..{MAX_EXPERIENCE_ID}, got "
-            f"{str(value)[:40]!r}"
-        )
-    return value
-
-
-def _path_text(value: Any, what: str) -> str:
-    if not isinstance(value, str) or not value:
-        raise ViewInputError(f"{what} must be a file path (a non-empty string), got {value!r}")
-    return value
-
-
 def query_points(
     depth_path: str, mask_path: str, intrinsics: Sequence[float], stride: int = 3
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -170,8 +117,8 @@ def query_points(
     from render.preprocess import PreprocessError, as_metres, check_intrinsics
 
     try:
-        depth = as_metres(read_image(_path_text(depth_path, "query.depth"), "depth"))
-        mask = read_image(_path_text(mask_path, "query.mask"), "mask") != 0
+        depth = as_metres(read_image(fields.path_text(depth_path, "query.depth"), "depth"))
+        mask = read_image(fields.path_text(mask_path, "query.mask"), "mask") != 0
         if mask.shape != depth.shape:
             raise ViewInputError(f"mask {mask.shape} does not match depth shape {depth.shape}")
         if isinstance(intrinsics, str | bytes) or not isinstance(intrinsics, Sequence):
@@ -243,30 +190,33 @@ def load_proposal_view(path: str | Path, stride: int = 3) -> ProposalView:
                 raise ViewInputError(f"{key} must be a list, got {data[key]!r}")
         grasps = [
             ViewGrasp(
-                _pose(g["T_cam_grasp"], f"grasp {i}"),
-                _number(g["width"], f"grasp {i}'s width", positive=True),
-                _number(g["score"], f"grasp {i}'s score"),
-                tuple(_experience_id(k, f"grasp {i}'s experience") for k in g["experiences"]),
+                fields.pose(g["T_cam_grasp"], f"grasp {i}"),
+                fields.number(g["width"], f"grasp {i}'s width", positive=True),
+                fields.number(g["score"], f"grasp {i}'s score"),
+                tuple(fields.experience_id(k, f"grasp {i}'s experience") for k in g["experiences"]),
             )
             for i, g in enumerate(data["grasps"])
         ]
         proposals = [
             ViewProposal(
-                _pose(p["T_cam_grasp"], f"proposal {i}"),
-                _number(p["width"], f"proposal {i}'s width", positive=True),
-                _number(p["score"], f"proposal {i}'s score"),
-                _number(p["descriptor_distance"], f"proposal {i}'s descriptor_distance"),
-                _experience_id(p["experience_id"], f"proposal {i}'s experience_id"),
-                _points(p.get("roi_input_points", []), f"proposal {i}'s roi_input_points"),
+                fields.pose(p["T_cam_grasp"], f"proposal {i}"),
+                fields.number(p["width"], f"proposal {i}'s width", positive=True),
+                fields.number(p["score"], f"proposal {i}'s score"),
+                fields.number(p["descriptor_distance"], f"proposal {i}'s descriptor_distance"),
+                fields.experience_id(p["experience_id"], f"proposal {i}'s experience_id"),
+                fields.points(p.get("roi_input_points", []), f"proposal {i}'s roi_input_points"),
             )
             for i, p in enumerate(data["proposals"])
         ]
         failures = [
-            (_experience_id(f["experience_id"], f"failure {i}'s experience_id"), str(f["reason"]))
+            (
+                fields.experience_id(f["experience_id"], f"failure {i}'s experience_id"),
+                str(f["reason"]),
+            )
             for i, f in enumerate(data.get("failures", []))
         ]
         distances = {
-            _experience_id(n["id"], f"nearest {i}'s id"): _number(
+            fields.experience_id(n["id"], f"nearest {i}'s id"): fields.number(
                 n["distance"], f"nearest {i}'s distance"
             )
             for i, n in enumerate(data.get("nearest", []))
