@@ -122,14 +122,8 @@ def build_manifest(
     }
 
 
-def check_compatible(
-    existing: dict,
-    manifest: dict,
-    root: Path,
-    fix: str = "use another --out directory, or delete this one to regenerate it",
-) -> None:
-    """Refuse to add shards to (or train from) a directory made from another config (or shard
-    split); ``fix`` ends the message."""
+def check_compatible(existing: dict, manifest: dict, root: Path) -> None:
+    """Refuse to add shards to a directory made from another config (or shard split)."""
     keys = ("config", "num_shards", "format")
     diff = [k for k in keys if existing.get(k) != manifest.get(k)]
     if not diff:
@@ -140,7 +134,8 @@ def check_compatible(
         fields = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     raise DatasetError(
         f"{root} already holds a dataset made with a different "
-        f"{', '.join(diff)}{f' (fields: {fields})' if fields else ''}; {fix}"
+        f"{', '.join(diff)}{f' (fields: {fields})' if fields else ''}; use another --out "
+        "directory, or delete this one to regenerate it"
     )
 
 

@@ -479,16 +479,6 @@ def test_a_batch_that_does_not_divide_over_the_devices_fails_first(tmp_path):
     assert "Traceback" not in err and "holds checkpoints" not in err
 
 
-def test_a_dataset_made_from_another_data_config_is_refused_naming_the_field(smoke_data):
-    from render.manifest import DatasetError
-
-    overrides = (*smoke(smoke_data).data.overrides, "--config.seed=12345")
-    other = smoke(smoke_data, f"--config.data.overrides={overrides!r}")
-    with pytest.raises(DatasetError, match=r"fields: \['seed'\].*--config.data.dir"):
-        ensure_dataset(other, smoke_data.parent)
-    assert ensure_dataset(smoke(smoke_data), smoke_data.parent).root == smoke_data
-
-
 def test_an_unknown_batch_norm_mode_is_refused_before_any_data_is_made(tmp_path):
     config = smoke(tmp_path / "data", "--config.batch_norm_stats=per-device")
     with pytest.raises(TrainingError, match="batch_norm_stats = 'per-device' is not one of"):

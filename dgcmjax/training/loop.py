@@ -26,7 +26,7 @@ from dgcmjax.training.distributed import Processes
 from dgcmjax.training.loader import batches
 from dgcmjax.training.train_step import TrainingError
 from render.dataset import Dataset, open_dataset
-from render.manifest import DatasetError, check_compatible
+from render.manifest import DatasetError
 from render.tempfiles import replace_atomic
 
 REPO = Path(__file__).resolve().parents[2]
@@ -57,29 +57,17 @@ def data_config_of(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
 
 
 def ensure_dataset(config: ml_collections.ConfigDict, workdir: Path) -> Dataset:
-    """Open the run's dataset, generating it first (render.generate) when it is absent.
-
-    Raises:
-        DatasetError: the directory holds a dataset made from another data config.
-    """
+    """Open the run's dataset, generating it first (render.generate) when it is absent."""
     from render.generate import generate
 
     root = dataset_dir(config, workdir)
     data_config = data_config_of(config)
     try:
-        ds = open_dataset(root)
+        return open_dataset(root)
     except DatasetError:  # absent or unfinished: generate (resumes an unfinished one)
         print(f"generating the training data into {root} ({config.data.config})", flush=True)
         generate(data_config, root)
         return open_dataset(root)
-    wanted = {**ds.manifest, "config": json.loads(config_to_json(data_config))}
-    check_compatible(
-        ds.manifest,
-        wanted,
-        root,
-        fix="set --config.data.dir to another directory, or delete this one to regenerate it",
-    )
-    return ds
 
 
 def split_objects(ds: Dataset, holdout_per_class: int) -> tuple[list[int], list[int]]:
