@@ -26,6 +26,7 @@ from robot.clutter.perception import SEGMENTATIONS
 from robot.clutter.scene import ClutterScene
 from robot.experiments.prior_experience import load_model_and_store, observe_on_table
 from robot.experiments.records import (
+    ATTEMPT_FIELDS,
     RecordLog,
     protocol_objects,
     run_settings,
@@ -39,13 +40,7 @@ from robot.segmentation import SegmentationError
 #: The config fields an episode's outcome depends on, given its scene index and kind.
 CLUTTER_FIELDS = (
     "objects",
-    "target_instances",
-    "library_seed",
-    "seed",
-    "depth_noise",
-    "transfer_roi_share",
-    "transfer_object_icp",
-    "max_candidates",
+    *ATTEMPT_FIELDS,
     "objects_per_scene",
     "area",
     "max_failures",
