@@ -7,8 +7,10 @@ A database is a directory holding ``experiences.sqlite`` (Python's stdlib ``sqli
   (D), ``crop_size`` (S) and ``created`` (Unix seconds).
 - ``experiences``: one row per :class:`~dgcmjax.experience.record.Experience`. Labels and scalars are
   columns; the descriptor is a raw little-endian float32 BLOB (so all N load in one query into an
-  (N, D) matrix); the arrays (crops, ROI, poses, codes, skips, full image) are one
-  ``np.savez_compressed`` BLOB each, with the contract's dtypes (masks bool). A row's
+  (N, D) matrix); the arrays (crops, ROI, poses, codes, skips, full image) are one ``.npz``
+  BLOB each, with the contract's dtypes (masks bool), written by ``np.savez_compressed`` in
+  older files and by :mod:`~dgcmjax.experience.database.npz` now (the same container deflated at
+  level 1 rather than 6, so every version reads every row; it reads both). A row's
   ``outcome`` is "succeeded" or "failed" (a failed attempt kept as a negative experience,
   :mod:`dgcmjax.experience.failures`); a schema 1 file, made before outcomes were kept, is
   migrated when opened writable (every older row a success) and read so when opened read-only.

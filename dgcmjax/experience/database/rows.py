@@ -3,9 +3,7 @@ contract (docs/design.md section 3) and encoded for the ``experiences`` columns,
 
 from __future__ import annotations
 
-import io
 import unicodedata
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -14,6 +12,7 @@ import numpy as np
 
 from dgcmjax.experience.database.errors import FIX_CORRUPT, ExperienceDBError, fix_rows
 from dgcmjax.experience.database.files import OUTCOMES
+from dgcmjax.experience.database.npz import read_npz, write_npz
 from dgcmjax.experience.record import Experience
 from render.gripper import MAX_GRASP_WIDTH
 
@@ -180,9 +179,7 @@ def _checked_scalars(row: Experience, first: Experience) -> tuple[float, float]:
 
 def _encode_arrays(arrays: dict[str, np.ndarray], n_skips: int) -> bytes:
     """One npz blob of the arrays (descriptor excluded) and the skip count (-1: skips None)."""
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, skips_count=np.int64(n_skips), **arrays)
-    return buffer.getvalue()
+    return write_npz({"skips_count": np.int64(n_skips), **arrays})
 
 
 def _encode_row(
@@ -257,8 +254,7 @@ def decode_row(record: tuple, dim: int, path: Path) -> Experience:
             f"{4 * dim} (descriptor_dim {dim} float32): {fix}"
         )
     try:
-        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
+        arrays = read_npz(blob)
         n_skips = int(arrays.pop("skips_count"))
         skips = None if n_skips < 0 else tuple(arrays.pop(f"skips_{i}") for i in range(n_skips))
         return Experience(
@@ -274,6 +270,6 @@ def decode_row(record: tuple, dim: int, path: Path) -> Experience:
             group=int(group),
             id=int(row_id),
         )
-    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as e:
+    except (ValueError, KeyError, TypeError) as e:
         message = f"row {row_id} (group {group}) of {path} cannot be decoded ({e}): {fix}"
         raise ExperienceDBError(message) from e
