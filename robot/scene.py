@@ -82,6 +82,8 @@ class Scene:
         K: (3, 3) intrinsics of the head camera's 640 x 480 image, pixels.
         seed: the seed of the last ``reset``.
         rest_pose: (4, 4) ``T_world_obj`` recorded when the object settled.
+        visual_geoms: (n,) the objects' visual geoms (here the one), as ``instance_masks``
+            numbers them.
     """
 
     def __init__(self, obj: ObjectModel, seed: int = 0, config: SceneConfig | None = None) -> None:
@@ -96,6 +98,7 @@ class Scene:
         )
         joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
         self.object_qpos_adr = int(m.jnt_qposadr[joint])
+        self.visual_geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")])
         self.object_dof_adr = int(m.jnt_dofadr[joint])
         # Vertices of the collision hull in the object frame: the object's lowest point.
         self._hull = np.asarray(obj.mesh.convex_hull.vertices, dtype=np.float64)
@@ -121,6 +124,7 @@ class Scene:
         self.table_top_z = float(self.config.table_height)
         self._scratch = mujoco.MjData(m)  # for rendering and queries; never the physics state
         self._renderer: OffscreenRenderer | None = None
+        self._segmenter: mujoco.Renderer | None = None
         self._external: dict[tuple[int, int], mujoco.Renderer] = {}
         self.home_qpos, self.home_ctrl = self._home_posture()
 
@@ -314,6 +318,26 @@ class Scene:
         depth[(depth < near) | (depth > far)] = 0.0
         return depth
 
+    def instance_masks(self) -> np.ndarray:
+        """(480, 640) int the simulator's instance mask of the head camera's view: object k's
+        pixels (its visual geom ``visual_geoms[k]``) hold k, all others -1 (the same pinhole as
+        ``head_depth``)."""
+        self.head_depth()  # sets the camera's intrinsics in the model
+        if self._segmenter is None:
+            w, h = HEAD_CAMERA_SIZE
+            self._segmenter = mujoco.Renderer(self.model, height=h, width=w)
+            self._segmenter.enable_segmentation_rendering()
+        option = mujoco.MjvOption()
+        option.geomgroup[COLLISION_GROUP] = 0
+        self._segmenter.update_scene(
+            self._sync_scratch(), camera=self.hsr.camera_id, scene_option=option
+        )
+        ids = self._segmenter.render()
+        geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
+        lookup = np.full(self.model.ngeom + 1, -1)
+        lookup[self.visual_geoms] = np.arange(len(self.visual_geoms))
+        return lookup[geom]
+
     def render_external(self, width: int = 640, height: int = 480) -> np.ndarray:
         """(height, width, 3) uint8 RGB image from the fixed external camera (robot and table)."""
         key = (int(width), int(height))
@@ -333,6 +357,9 @@ class Scene:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._segmenter is not None:
+            self._segmenter.close()
+            self._segmenter = None
         for renderer in self._external.values():
             renderer.close()
         self._external.clear()

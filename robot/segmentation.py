@@ -24,11 +24,12 @@ Steps of :func:`segment_object`:
    at least ``min_object_points`` points. :func:`segment_clusters` keeps every such cluster (a
    scene of several objects; objects that touch are one cluster).
 
-The mask is full resolution. Points within ``min_height`` (6 mm) of the table are never in it:
-the object's bottom 6 mm are lost to the contact band. 6 mm is about four standard deviations
-of the table's heights seen through the head camera's sensor model (``robot/sensor.py``: 1.4 mm,
-robust, over the can's trial scene), so noisy table pixels stay out (0.03 % exceed it, scattered,
-too few for a cluster); 1 cm, the earlier value, left only the top 2 mm of a 12 mm tape roll.
+The mask is full resolution. Points within ``min_height`` (6 mm) of the table, the contact
+band, are not candidates: 6 mm is about four standard deviations of the table's heights through
+the head camera's sensor model (``robot/sensor.py``: 1.4 mm, robust, over the can's trial scene),
+so noisy table pixels stay out (0.03 % exceed it, scattered, too few for a cluster). The object's
+bottom 6 mm are lost to the band unless ``keep_bottom`` adds the band's points under the cluster
+(``robot/footprint.py``).
 
 Frames and units: OpenCV camera frame, metres. A plane is ``(a, b, c, d)`` with
 ``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit normal pointing towards the camera, so ``d > 0``
@@ -42,9 +43,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import cKDTree
 
 from render.camera import pixel_rays
+from robot.footprint import bottom_points
+from robot.plane import height_above, inside_table, oriented_plane, refine_plane
 
 MIN_DEPTH_M = 0.2  # HSR head camera's range (docs/design.md section 6)
 MAX_DEPTH_M = 3.0  # working range: farther returns are ignored
@@ -82,30 +85,6 @@ class Segmentation:
     def clusters(self) -> int:
         """Number of DBSCAN clusters found among the candidates."""
         return len(self.cluster_sizes)
-
-
-def height_above(points: np.ndarray, plane: np.ndarray) -> np.ndarray:
-    """(N,) signed heights in metres of (N, 3) camera-frame points above ``plane`` (4,)."""
-    return points @ plane[:3] + plane[3]
-
-
-def oriented_plane(normal: np.ndarray, d: float) -> np.ndarray:
-    """(4,) plane with a unit normal pointing towards the camera (the origin on its positive
-    side)."""
-    n = np.asarray(normal, dtype=np.float64)
-    scale = np.linalg.norm(n)
-    plane = np.append(n, d) / scale
-    return -plane if plane[3] < 0 else plane
-
-
-def fit_plane(points: np.ndarray) -> np.ndarray:
-    """(4,) least-squares plane (smallest principal axis through the centroid) of (N, 3) points,
-    oriented towards the camera."""
-    centroid = points.mean(axis=0)
-    centred = points - centroid
-    _, vectors = np.linalg.eigh(centred.T @ centred)  # eigenvalues ascending
-    normal = vectors[:, 0]
-    return oriented_plane(normal, -float(normal @ centroid))
 
 
 def valid_points(
@@ -170,45 +149,6 @@ def choose_table(
     cos_tilt = np.cos(np.radians(max_tilt_deg))
     horizontal = [p for p in planes if p[0][:3] @ up >= cos_tilt]
     return min(horizontal, key=lambda p: p[0][3]) if horizontal else None
-
-
-def refine_plane(
-    plane: np.ndarray, points: np.ndarray, threshold: float, rounds: int = 2
-) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares refit of ``plane`` (4,) to the (N, 3) points within ``threshold`` of it,
-    ``rounds`` times. Returns the plane and the (N,) bool inliers of the last one."""
-    inliers = np.abs(height_above(points, plane)) < threshold
-    for _ in range(rounds):
-        if inliers.sum() < 3:
-            break
-        plane = fit_plane(points[inliers])
-        inliers = np.abs(height_above(points, plane)) < threshold
-    return plane, inliers
-
-
-def plane_basis(plane: np.ndarray) -> np.ndarray:
-    """(3, 2) orthonormal in-plane axes of ``plane`` (4,)."""
-    n = plane[:3]
-    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(n, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.column_stack([e1, np.cross(n, e1)])
-
-
-def inside_table(
-    points: np.ndarray, table_points: np.ndarray, plane: np.ndarray, margin: float
-) -> np.ndarray:
-    """(N,) bool: (N, 3) points whose projection onto ``plane`` lies inside the convex hull of the
-    projected (M, 3) ``table_points``, grown by ``margin`` metres."""
-    basis = plane_basis(plane)
-    table_2d = table_points @ basis
-    try:
-        hull = ConvexHull(table_2d)
-    except QhullError:
-        return np.zeros(len(points), dtype=bool)
-    equations = hull.equations  # (F, 3): unit outward normal, offset; inside when <= 0
-    distance = (points @ basis) @ equations[:, :2].T + equations[:, 2]
-    return (distance <= margin).all(axis=1)
 
 
 def even_subsample(count: int, limit: int) -> np.ndarray:
@@ -289,6 +229,9 @@ class TableView:
         valid: (H, W) bool pixels of valid depth. points: (N, 3) their points, row-major.
         plane: (4,) the table plane. table_inliers: pixels within the inlier distance of it.
         planes_found: planes RANSAC extracted. above: (N,) bool candidates above the table.
+        K: (3, 3) the image's intrinsics.
+        bottom_band: ``min_height`` where the band's points under a cluster join its mask
+            (``keep_bottom``), else None.
     """
 
     valid: np.ndarray
@@ -297,12 +240,18 @@ class TableView:
     table_inliers: int
     planes_found: int
     above: np.ndarray
+    K: np.ndarray
+    bottom_band: float | None = None
 
     def segmentation(self, chosen: np.ndarray, sizes: tuple[int, ...]) -> Segmentation:
         """The :class:`Segmentation` of the candidates ``chosen`` ((C,) bool over the ``above``
         points, C = ``above.sum()``) with the clusters' ``sizes``."""
         object_points = np.zeros(len(self.points), dtype=bool)
         object_points[np.flatnonzero(self.above)[chosen]] = True
+        if self.bottom_band is not None:
+            object_points |= bottom_points(
+                self.points, self.valid, self.K, self.plane, object_points, self.bottom_band
+            )
         mask = np.zeros(self.valid.shape, dtype=bool)
         mask[self.valid] = object_points
         return Segmentation(
@@ -333,6 +282,7 @@ def find_table(
     min_height: float,
     max_height: float,
     hull_margin: float,
+    keep_bottom: bool,
 ) -> TableView:
     """Steps 1-4 of the module docstring: the table plane and the candidate points above it
     (arguments as :func:`segment_object`'s).
@@ -375,7 +325,9 @@ def find_table(
     inliers = np.abs(height) < plane_threshold
     above = (height > min_height) & (height < max_height)
     above[above] = inside_table(points[above], sample_points[sample_inliers], plane, hull_margin)
-    return TableView(valid, points, plane, int(inliers.sum()), len(planes), above)
+    bottom = min_height if keep_bottom else None
+    found = (int(inliers.sum()), len(planes))
+    return TableView(valid, points, plane, *found, above, K, bottom)
 
 
 def segment_object(
@@ -395,6 +347,7 @@ def segment_object(
     min_height: float = 0.006,
     max_height: float = 0.5,
     hull_margin: float = 0.01,
+    keep_bottom: bool = False,
     dbscan_eps: float = 0.02,
     dbscan_min_points: int = 10,
     max_cluster_points: int = 1500,
@@ -416,6 +369,7 @@ def segment_object(
         min_plane_fraction: a plane needs this fraction of the sampled points.
         min_height, max_height: object points lie this high above the table, metres.
         hull_margin: the table's extent (convex hull of its inliers) grown by this, metres.
+        keep_bottom: add the contact band's points under the cluster (``robot/footprint.py``).
         dbscan_eps, dbscan_min_points: DBSCAN's neighbourhood radius (metres) and density.
         max_cluster_points: DBSCAN runs on at most this many candidates (even subsample).
         min_object_points: the smallest cluster that counts as an object (full resolution).

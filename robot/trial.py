@@ -111,6 +111,7 @@ def run_trial(
     *,
     noise: bool = False,
     max_candidates: int = DEFAULT_MAX_CANDIDATES,
+    keep_bottom: bool = False,
     observer: Callable[[str], None] | None = None,
     on_success: Callable[[Observation, np.ndarray, float], None] | None = None,
 ) -> TrialRecord:
@@ -118,7 +119,7 @@ def run_trial(
 
     ``on_success(observation, T_cam_grasp, width)`` is called after a successful grasp with what
     the method saw and the grasp that worked, in the camera frame of the observation
-    (incremental learning stores it).
+    (incremental learning stores it). ``keep_bottom``: segmentation's (``robot/footprint.py``).
     """
     seconds: dict[str, float] = {}
     t = time.perf_counter()
@@ -147,7 +148,7 @@ def run_trial(
         depth = observe(scene, seed if noise else None)
         tick("render")
         try:
-            segmentation = segment_object(depth, scene.K, rng_seed=seed)
+            segmentation = segment_object(depth, scene.K, rng_seed=seed, keep_bottom=keep_bottom)
         except SegmentationError as error:
             record.reason, record.detail = "no-proposal", f"segmentation: {error}"
             return record

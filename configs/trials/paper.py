@@ -29,6 +29,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.transfer_roi_share = 0.5
     c.transfer_object_icp = True  # bool: refine a transfer's rotation by ICP of the whole object
     c.max_candidates = 10  # ranked proposals checked for reach and collision before giving up
+    # bool: segmentation keeps the object's bottom 6 mm, the contact band's points under its
+    # cluster (robot/footprint.py), in trials, prior experience and clutter attempts alike.
+    c.keep_bottom = False
     # Prior experience for dgcm / fused: annotated views of other instances (never targets).
     c.experience_instances = (0, 1, 2)  # instance indices of each class
     c.experience_views = 2  # annotated head-camera views stored per experience instance

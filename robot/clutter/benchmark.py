@@ -184,6 +184,7 @@ def run_clutter(
                     max_candidates=config.max_candidates,
                     max_failures=config.max_failures,
                     extra_attempts=config.extra_attempts,
+                    keep_bottom=config.keep_bottom,
                     observer=observer,
                 )
             log.append(record)

@@ -168,15 +168,18 @@ def attempt_grasp(
     segmentation: str = "depth",
     noise: bool = False,
     max_candidates: int = 10,
+    keep_bottom: bool = False,
     observer: Callable[[str], None] | None = None,
 ) -> Attempt:
-    """Attempt ``index`` of the episode of scene ``seed`` (module docstring)."""
+    """Attempt ``index`` of the episode of scene ``seed`` (module docstring); ``keep_bottom``
+    as ``segment_object``'s."""
     record, t = Attempt(index), time.perf_counter()
     attempt_seed = int(seed) * 7919 + 104_729 * (index + 1)
     try:
         depth = observe(scene, attempt_seed if noise else None)
         try:
-            clusters = topmost_first(segment_scene(scene, depth, segmentation, attempt_seed))
+            found = segment_scene(scene, depth, segmentation, attempt_seed, keep_bottom)
+            clusters = topmost_first(found)
         except SegmentationError as error:
             clusters, record.detail = [], f"segmentation: {error}"
         record.clusters = len(clusters)
@@ -235,10 +238,12 @@ def run_episode(
     max_candidates: int = 10,
     max_failures: int = 2,
     extra_attempts: int = 2,
+    keep_bottom: bool = False,
     observer: Callable[[str], None] | None = None,
 ) -> EpisodeRecord:
     """Lay ``scene`` out for ``record.seed`` and run the episode into ``record`` (its attempts,
-    the objects removed and fallen, why it ended); ``observer`` as ``execute_grasp``'s."""
+    the objects removed and fallen, why it ended); ``observer`` as ``execute_grasp``'s,
+    ``keep_bottom`` as ``segment_object``'s."""
     t = time.perf_counter()
     try:
         scene.reset(record.seed)
@@ -255,6 +260,7 @@ def run_episode(
             segmentation=record.segmentation,
             noise=noise,
             max_candidates=max_candidates,
+            keep_bottom=keep_bottom,
             observer=observer,
         )
 

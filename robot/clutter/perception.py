@@ -29,7 +29,7 @@ MIN_OBJECT_POINTS = 50  # pixels an object's segmentation needs (as segment_obje
 
 
 def simulator_segmentations(
-    scene: ClutterScene, depth: np.ndarray, rng_seed: int
+    scene: ClutterScene, depth: np.ndarray, rng_seed: int, keep_bottom: bool = False
 ) -> list[Segmentation]:
     """One :class:`Segmentation` per object with at least ``MIN_OBJECT_POINTS`` pixels above
     the table in the simulator's instance mask of the head camera's view, largest first.
@@ -37,7 +37,8 @@ def simulator_segmentations(
     Raises:
         SegmentationError: the table is not found in ``depth``.
     """
-    view = find_table(depth, scene.K, **(table_defaults() | {"rng_seed": rng_seed}))
+    options = {"rng_seed": rng_seed, "keep_bottom": keep_bottom}
+    view = find_table(depth, scene.K, **(table_defaults() | options))
     ids = scene.instance_masks()[view.valid][view.above]
     labels, counts = np.unique(ids[ids >= 0], return_counts=True)
     order = np.argsort(-counts, kind="stable")
@@ -48,18 +49,18 @@ def simulator_segmentations(
 
 
 def segment_scene(
-    scene: ClutterScene, depth: np.ndarray, mode: str, rng_seed: int
+    scene: ClutterScene, depth: np.ndarray, mode: str, rng_seed: int, keep_bottom: bool = False
 ) -> list[Segmentation]:
     """Every object segmented from (480, 640) ``depth`` in metres, by ``mode`` ('depth' or
-    'simulator'; module docstring), largest first.
+    'simulator'; module docstring), largest first; ``keep_bottom`` as ``segment_object``'s.
 
     Raises:
         ValueError: an unknown mode. SegmentationError: the table is not found.
     """
     if mode == "depth":
-        return segment_clusters(depth, scene.K, rng_seed=rng_seed)
+        return segment_clusters(depth, scene.K, rng_seed=rng_seed, keep_bottom=keep_bottom)
     if mode == "simulator":
-        return simulator_segmentations(scene, depth, rng_seed)
+        return simulator_segmentations(scene, depth, rng_seed, keep_bottom)
     raise ValueError(f"unknown segmentation {mode!r}: choose one of {', '.join(SEGMENTATIONS)}")
 
 

@@ -17,9 +17,8 @@ import mujoco
 import numpy as np
 
 from render.objects import ObjectModel
-from robot.hsr import HEAD_CAMERA_SIZE
 from robot.scene import Scene, SceneConfig
-from robot.scene_spec import COLLISION_GROUP, build_objects_spec
+from robot.scene_spec import build_objects_spec
 
 PARK_XY = (-2.5, -4.0)  # first parking place on the floor (behind the robot, out of view)
 PARK_STEP = 0.5  # metres between parking places along -y
@@ -83,7 +82,6 @@ class ClutterScene(Scene):
         self._robot_qpos, self._robot_dof = robot_qpos, robot_dof
         self.in_scene = np.zeros(len(self.objects), dtype=bool)
         self.target = 0
-        self._segmenter: mujoco.Renderer | None = None
         self.seed = 0
         self.clear()
 
@@ -221,30 +219,3 @@ class ClutterScene(Scene):
         """
         self.seed = int(seed)
         self.arrange(self, self.kind, self.seed)
-
-    # -- images --------------------------------------------------------------------------------
-    def instance_masks(self) -> np.ndarray:
-        """(480, 640) int the simulator's instance mask of the head camera's view: object k's
-        pixels hold k, all others -1 (the same pinhole as ``head_depth``)."""
-        self.head_depth()  # sets the camera's intrinsics in the model
-        if self._segmenter is None:
-            w, h = HEAD_CAMERA_SIZE
-            self._segmenter = mujoco.Renderer(self.model, height=h, width=w)
-            self._segmenter.enable_segmentation_rendering()
-        option = mujoco.MjvOption()
-        option.geomgroup[COLLISION_GROUP] = 0
-        self._segmenter.update_scene(
-            self._sync_scratch(), camera=self.hsr.camera_id, scene_option=option
-        )
-        ids = self._segmenter.render()
-        geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
-        lookup = np.full(self.model.ngeom + 1, -1)
-        lookup[self.visual_geoms] = np.arange(len(self.objects))
-        return lookup[geom]
-
-    def close(self) -> None:
-        """Free the rendering contexts."""
-        if self._segmenter is not None:
-            self._segmenter.close()
-            self._segmenter = None
-        super().close()

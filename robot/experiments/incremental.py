@@ -131,6 +131,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
                 seed,
                 noise=config.depth_noise,
                 max_candidates=config.max_candidates,
+                keep_bottom=config.keep_bottom,
                 on_success=success_recorder(db, model, obj, trial_id),
             )
             extra = {}

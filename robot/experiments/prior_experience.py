@@ -44,16 +44,20 @@ class AnnotatedView:
     class_name: str
 
 
-def observe_on_table(scene: Scene, seed: int, noise: bool = False) -> Observation:
+def observe_on_table(
+    scene: Scene, seed: int, noise: bool = False, keep_bottom: bool = False
+) -> Observation:
     """Reset ``scene`` with ``seed``, look with the head camera (through the sensor model with
-    ``noise``, its randomness from ``seed`` as a trial's) and segment the object.
+    ``noise``, its randomness from ``seed`` as a trial's) and segment the object (keeping its
+    bottom with ``keep_bottom``, as a trial does).
 
     Raises:
         SegmentationError: the object could not be segmented.
     """
     scene.reset(seed)
     depth = observe(scene, seed if noise else None)
-    return Observation(depth, scene.K, segment_object(depth, scene.K, rng_seed=seed))
+    segmentation = segment_object(depth, scene.K, rng_seed=seed, keep_bottom=keep_bottom)
+    return Observation(depth, scene.K, segmentation)
 
 
 def camera_from_object(scene: Scene) -> np.ndarray:
@@ -136,6 +140,7 @@ def build_experience_database(
     baseline: str = "antipodal",
     verify: bool = False,
     noise: bool = False,
+    keep_bottom: bool = False,
 ):
     """The prior experience of a trial protocol, from objects that are never trial targets.
 
@@ -146,7 +151,8 @@ def build_experience_database(
     this simulator). With ``verify``, an annotated grasp is stored only when the robot, executing
     it on that very view, holds the object (the database keeps successful grasps only, as the
     paper's does). With ``noise`` every view and trial sees through the sensor model, seeded by
-    its own seed. Resumable: what is stored already (by its source tag) is skipped.
+    its own seed, and with ``keep_bottom`` every segmentation keeps the object's bottom
+    (``robot/footprint.py``). Resumable: what is stored already (by its source tag) is skipped.
     """
     db = open_or_create_database(directory, model, model_path)
     done = {g.source for g in db.groups()}
@@ -159,7 +165,7 @@ def build_experience_database(
             scene = scene or Scene(obj)
             view_seed = seed + 1000 * k + 17
             try:
-                observation = observe_on_table(scene, view_seed, noise)
+                observation = observe_on_table(scene, view_seed, noise, keep_bottom)
             except SegmentationError:
                 continue
             for a, (T_cam, width) in enumerate(annotations_in_camera(scene, kinds)):
@@ -180,6 +186,7 @@ def build_experience_database(
                 k,
                 seed + 7 * index + 31 * k + 5,
                 noise=noise,
+                keep_bottom=keep_bottom,
                 on_success=success_recorder(db, model, obj, trial_id),
             )
         if scene is not None:
@@ -218,6 +225,7 @@ def prior_experience(config: ml_collections.ConfigDict, model, model_path: str, 
         config.experience_baseline,
         config.verify_annotations,
         config.depth_noise,
+        config.keep_bottom,
     )
 
 

@@ -71,6 +71,7 @@ ATTEMPT_FIELDS = (
     "transfer_roi_share",
     "transfer_object_icp",
     "max_candidates",
+    "keep_bottom",
 )
 #: The same for a trial: a trial's seed follows its object's place in the protocol,
 #: ``config.objects`` (``trials.seed_indices``), so the protocol is kept; ``--objects`` only
@@ -98,7 +99,11 @@ PRIOR_FIELDS = (
     "library_seed",
     "seed",
     "depth_noise",
+    "keep_bottom",
 )
+#: Fields added to the kept settings after results had kept theirs, with the value all earlier
+#: results were made at: a result that did not record one resumes while it is that value.
+ADDED_SETTINGS = {"keep_bottom": False}
 
 
 def run_settings(config: ml_collections.ConfigDict, fields: Sequence[str], **extra) -> dict:
@@ -123,7 +128,8 @@ def keep_settings(where: Path, settings: dict, results: Path, has_results: bool)
         return
     if not where.exists():
         return
-    before = json.loads(where.read_text())
+    before = {name: value for name, value in ADDED_SETTINGS.items() if name in settings}
+    before |= json.loads(where.read_text())
     changed = []
     for name in sorted(before.keys() | settings.keys()):
         if before.get(name) != settings.get(name):

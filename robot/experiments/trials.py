@@ -141,6 +141,7 @@ def run_trials(
                 trial_seed(config, index, pose),
                 noise=config.depth_noise,
                 max_candidates=config.max_candidates,
+                keep_bottom=config.keep_bottom,
                 observer=observer,
             )
             log.append(record, replay_fields(scene, record, phases))
