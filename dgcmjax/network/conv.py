@@ -22,10 +22,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
-from dgcmjax.network.padding import same_padding, transpose_same_pad_before
+from dgcmjax.network.padding import same_padding, subpixel_taps
 
 Array = jax.Array
 
@@ -107,28 +106,6 @@ def patch_conv(
         for j in range(D)
     ]
     return jnp.concatenate(windows, axis=-1) @ kernel.reshape(-1, kernel.shape[-1])
-
-
-def subpixel_taps(kernel: int, stride: int) -> tuple[np.ndarray, int]:
-    """Which kernel tap serves each output phase and input offset of a SAME transposed conv.
-
-    Output pixel ``o = stride * p + r`` of ``lax.conv_transpose(x, w, (stride,), "SAME")`` is
-    ``sum_d x[p + d] * w[taps[r, d - lo]]`` over input offsets ``d`` in ``[lo, lo + D)``, where
-    tap index ``kernel`` stands for a zero tap. Returns ``(taps (stride, D) int, lo)``.
-    """
-    pad = transpose_same_pad_before(kernel, stride)
-    pairs = [
-        (r, (r + t - pad) // stride, t)
-        for r in range(stride)
-        for t in range(kernel)
-        if (r + t - pad) % stride == 0
-    ]
-    lo = min(d for _, d, _ in pairs)
-    hi = max(d for _, d, _ in pairs)
-    taps = np.full((stride, hi - lo + 1), kernel)
-    for r, d, t in pairs:
-        taps[r, d - lo] = t
-    return taps, lo
 
 
 Taps = tuple[tuple[int, ...], ...]

@@ -10,9 +10,10 @@ Shapes for crop size S, descriptor size D; images NHWC float32:
 - :meth:`NumpyDGCMNet.decode`: [f_i, f_e, c_e] (B, 3D) with the skips -> V_{i;e} (B, S, S, 3).
 
 Padding follows XLA's ``SAME`` exactly (for stride s and kernel k the total padding of an axis of
-n is ``max((ceil(n/s) - 1) s + k - n, 0)``, the smaller half first), and the transposed
-convolutions follow ``lax.conv_transpose`` (input dilated by the stride, kernel not flipped), so the
-outputs match the Flax model to float32 rounding (tests/test_inference.py).
+n is ``max((ceil(n/s) - 1) s + k - n, 0)``, the smaller half first), and the decoder's transposed
+convolutions follow ``lax.conv_transpose`` (input dilated by the stride, kernel not flipped; run
+channels first as sub-pixel convolutions, :mod:`dgcmjax.network.numpy_decoder`), so the outputs
+match the Flax model to float32 rounding (tests/test_inference.py).
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ import numpy as np
 
 from dgcmjax.network.bundled import BUNDLED_MODEL
 from dgcmjax.network.config import ModelConfig
-from dgcmjax.network.padding import max_pool_3x3_s2, same_padding, transpose_same_pad_before
+from dgcmjax.network.numpy_decoder import DecoderCF
+from dgcmjax.network.padding import max_pool_3x3_s2, same_padding
 
 EXPORT_FORMAT = 1  # the version of the exported layout (dgcmjax.network.model_file) it reads
 BATCH_NORM_EPSILON = 1e-5  # flax.nnx.BatchNorm's default
@@ -74,38 +76,6 @@ class Conv:
         patches = np.ascontiguousarray(windows.transpose(0, 1, 2, 4, 5, 3))
         y = patches.reshape(B * Ho * Wo, k * k * cin) @ self.kernel.reshape(k * k * cin, cout)
         return (y + self.bias).reshape(B, Ho, Wo, cout)
-
-
-@dataclass(frozen=True)
-class ConvTranspose:
-    """``lax.conv_transpose`` with SAME padding (HWIO kernel, not flipped) and bias."""
-
-    kernel: np.ndarray  # (k, k, Cin, Cout) float32
-    bias: np.ndarray  # (Cout,)
-    stride: int = 2
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """(B, H, W, Cin) -> (B, sH, sW, Cout).
-
-        The transposed convolution is a correlation of the stride-dilated input padded by
-        ``(pad_lo, pad_hi)``: output o sums ``x[m] @ kernel[a]`` over ``o = s m - a + pad_lo``.
-        Each kernel tap is one matrix product of the undilated input, scattered with stride s.
-        """
-        k, _, cin, cout = self.kernel.shape
-        s = self.stride
-        B, H, W, _ = x.shape
-        pad_lo = transpose_same_pad_before(k, s)
-        offset = k - 1 - pad_lo  # buffer index = o + offset >= 0
-        taps = x.reshape(-1, cin) @ self.kernel.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
-        taps = taps.reshape(B, H, W, k, k, cout)
-        buffer = np.zeros((B, s * (H - 1) + k, s * (W - 1) + k, cout), dtype=np.float32)
-        for a in range(k):
-            row = k - 1 - a
-            for c in range(k):
-                col = k - 1 - c
-                buffer[:, row : row + s * H : s, col : col + s * W : s] += taps[:, :, :, a, c]
-        out = buffer[:, offset : offset + s * H, offset : offset + s * W]
-        return out + self.bias
 
 
 def leaky(x: np.ndarray, slope: float) -> np.ndarray:
@@ -157,6 +127,14 @@ class _Weights:
 
     def dense(self, module: str) -> tuple[np.ndarray, np.ndarray]:
         return self.get(f"params/{module}/kernel"), self.get(f"params/{module}/bias")
+
+
+def skip_channels(cfg: ModelConfig) -> list[tuple[int, int]]:
+    """Per decoder level (coarse to fine) the channels of its (geometry, VD-NOC) skip halves."""
+    c = cfg.channels
+    geometry = [c(64), 4 * c(64), 4 * c(128), c(256), c(256)]  # encoder outputs, S/2 ... S/32
+    vdnoc = [c(f) for f in VDNOC_ENCODER_FEATURES]
+    return [(geometry[4 - level] // 2, vdnoc[4 - level] // 2) for level in range(5)]
 
 
 def variable_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
@@ -213,12 +191,10 @@ def variable_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
     base = S // 32
     cin = 2048 // (base * base)
     dense("decoder/dense", 3 * D, base * base * cin)
-    geometry = [c(64), 4 * c(64), 4 * c(128), c(256), c(256)]
-    vdnoc = [cfg.channels(f) for f in VDNOC_ENCODER_FEATURES]
     for level, features in enumerate(cfg.decoder_features):
-        skip = geometry[4 - level] // 2 + vdnoc[4 - level] // 2
+        cg, cv = skip_channels(cfg)[level]
         cout = c(features)
-        conv(f"decoder/ups/{level}", 5, cin + skip, cout)
+        conv(f"decoder/ups/{level}", 5, cin + cg + cv, cout)
         conv(f"decoder/convs/{level}", 3, cout, cout)
         cin = cout
     conv("decoder/out", 3, cin, 3)
@@ -368,14 +344,16 @@ class NumpyDGCMNet:
         self.vdnoc_convs = [w.conv(f"vdnoc/convs/{k}", 2) for k in range(5)]
         self.vdnoc_dense = w.dense("vdnoc/dense")
         self.decoder_dense = w.dense("decoder/dense")
-        self.ups = [
-            ConvTranspose(
-                w.get(f"params/decoder/ups/{k}/kernel"), w.get(f"params/decoder/ups/{k}/bias")
-            )
-            for k in range(5)
-        ]
-        self.decoder_convs = [w.conv(f"decoder/convs/{k}") for k in range(5)]
-        self.out = w.conv("decoder/out")
+        ups = [w.dense(f"decoder/ups/{k}") for k in range(5)]  # (kernel, bias)
+        convs = [w.conv(f"decoder/convs/{k}") for k in range(5)]
+        out = w.conv("decoder/out")
+        self.decoder = DecoderCF(
+            ups,
+            skip_channels(cfg),
+            [(c.kernel, c.bias) for c in convs],
+            (out.kernel, out.bias),
+            cfg.leaky_slope,
+        )
 
     def _check(self, x: np.ndarray, name: str) -> np.ndarray:
         S = self.config.crop_size
@@ -435,10 +413,4 @@ class NumpyDGCMNet:
         code = np.concatenate([np.broadcast_to(f_i, f_e.shape), f_e, c_e], axis=-1)
         kernel, bias = self.decoder_dense
         x = leaky(code.astype(np.float32) @ kernel + bias, slope).reshape(B, base, base, -1)
-        for level, (up, conv) in enumerate(zip(self.ups, self.decoder_convs, strict=True)):
-            g, v = geometry_skips[4 - level], vdnoc_skips[4 - level]
-            g = np.broadcast_to(g, (B, *g.shape[1:]))
-            v = np.broadcast_to(v, (B, *v.shape[1:]))
-            x = np.concatenate([x, g, v], axis=-1)
-            x = leaky(conv(leaky(up(x), slope)), slope)
-        return np.tanh(self.out(x))
+        return self.decoder(x, geometry_skips, vdnoc_skips)

@@ -1,4 +1,5 @@
-"""XLA's SAME padding rules, and the max pool, shared by the Flax model and the numpy path.
+"""XLA's SAME padding rules, the sub-pixel taps of its transposed convolutions, and the max pool,
+shared by the Flax model and the numpy path.
 
 JAX-free (the numpy inference path imports it); array functions take their array module ``xp``
 (``numpy`` or ``jax.numpy``), so both paths run the same code.
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 from types import ModuleType
 from typing import Any
+
+import numpy as np
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -25,6 +28,28 @@ def transpose_same_pad_before(kernel: int, stride: int) -> int:
     ``o + t - pad_before = stride * m`` (kernel not flipped); the output has ``stride * n`` pixels.
     """
     return kernel - 1 if stride > kernel - 1 else -(-(kernel + stride - 2) // 2)
+
+
+def subpixel_taps(kernel: int, stride: int) -> tuple[np.ndarray, int]:
+    """Which kernel tap serves each output phase and input offset of a SAME transposed conv.
+
+    Output pixel ``o = stride * p + r`` of ``lax.conv_transpose(x, w, (stride,), "SAME")`` is
+    ``sum_d x[p + d] * w[taps[r, d - lo]]`` over input offsets ``d`` in ``[lo, lo + D)``, where
+    tap index ``kernel`` stands for a zero tap. Returns ``(taps (stride, D) int, lo)``.
+    """
+    pad = transpose_same_pad_before(kernel, stride)
+    pairs = [
+        (r, (r + t - pad) // stride, t)
+        for r in range(stride)
+        for t in range(kernel)
+        if (r + t - pad) % stride == 0
+    ]
+    lo = min(d for _, d, _ in pairs)
+    hi = max(d for _, d, _ in pairs)
+    taps = np.full((stride, hi - lo + 1), kernel)
+    for r, d, t in pairs:
+        taps[r, d - lo] = t
+    return taps, lo
 
 
 def pool_windows(x: Any, xp: ModuleType) -> list[Any]:
