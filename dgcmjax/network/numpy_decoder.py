@@ -30,6 +30,7 @@ layers against ``lax``, tests/test_inference.py the decoder against the Flax mod
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -42,13 +43,41 @@ COPY_COST = 10
 input, rather than its product, when the padding adds fewer than 1 / COPY_COST of Cin columns."""
 
 
-def _joined(parts: Sequence[np.ndarray], before: int = 0, after: int = 0) -> np.ndarray:
+class _Scratch(threading.local):
+    """This thread's buffers for a layer's temporaries, one per role, reused by every layer and
+    call (a decode of 10 experiences at 64 px makes about 90 MB of temporaries; allocated afresh
+    each time, the system allocator hands most of them back to the kernel and takes them again,
+    page faults that cost as much as the arithmetic). Grown to the largest request, kept for the
+    thread's life. A role's buffer is only used inside one layer call, never returned."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def get(self, role: str, shape: tuple[int, ...], zero: bool = False) -> np.ndarray:
+        """A float32 array of ``shape`` on the ``role`` buffer (its old contents, or zeros)."""
+        size = int(np.prod(shape))
+        buffer = self.buffers.get(role)
+        if buffer is None or buffer.size < size:
+            buffer = self.buffers[role] = np.empty(size, np.float32)
+        out = buffer[:size].reshape(shape)
+        if zero:
+            out.fill(0.0)
+        return out
+
+
+_scratch = _Scratch()
+
+
+def _joined(
+    parts: Sequence[np.ndarray], before: int = 0, after: int = 0, role: str = "joined"
+) -> np.ndarray:
     """The (C, B, H, W) ``parts`` (batch 1 broadcast) concatenated on channels and zero-padded
-    by ``before`` and ``after`` pixels on both axes: (sum C, B, H + before + after, ...)."""
+    by ``before`` and ``after`` pixels on both axes: (sum C, B, H + before + after, ...), on the
+    scratch buffer ``role``."""
     C = sum(p.shape[0] for p in parts)
     B = max(p.shape[1] for p in parts)
     H, W = parts[0].shape[2:]
-    out = np.zeros((C, B, H + before + after, W + before + after), np.float32)
+    out = _scratch.get(role, (C, B, H + before + after, W + before + after), zero=True)
     c = 0
     for p in parts:
         out[c : c + p.shape[0], :, before : before + H, before : before + W] = p
@@ -61,14 +90,15 @@ def _shifted_sum(
 ) -> np.ndarray:
     """(rows, B, H, W): the sum over ``terms`` (t, dy, dx) of block t (rows ``t * rows`` on) of
     ``products`` (T rows, B, Hp, Wp), zero-padded by ``pad`` = (before, after) pixels on both
-    axes, moved by (dy, dx): ``out[:, b, y, x] = sum products[t-block, b, y + dy, x + dx]``."""
+    axes, moved by (dy, dx): ``out[:, b, y, x] = sum products[t-block, b, y + dy, x + dx]``
+    (a view of the scratch buffer "sum": use it before the next call)."""
     _, B, Hp, Wp = products.shape
     H, W = Hp - sum(pad), Wp - sum(pad)
     n = B * Hp * Wp - (Hp - H) * Wp - (Wp - W)  # the columns whose windows can be in bounds
     flat = products.reshape(products.shape[0], -1)
     (t, dy, dx), *rest = terms
     shift = dy * Wp + dx
-    out = np.empty((rows, B * Hp * Wp), np.float32)
+    out = _scratch.get("sum", (rows, B * Hp * Wp))
     head = out[:, :n]
     np.copyto(head, flat[t * rows : (t + 1) * rows, shift : shift + n])
     for t, dy, dx in rest:
@@ -103,10 +133,11 @@ class ConvCF:
         xp = _joined(parts, pad, k - 1 - pad)
         B = xp.shape[1]
         if not self.im2col:
-            products = (self.matrix @ xp.reshape(cin, -1)).reshape(k * k * cout, *xp.shape[1:])
+            products = _scratch.get("products", (k * k * cout, *xp.shape[1:]))
+            np.matmul(self.matrix, xp.reshape(cin, -1), out=products.reshape(k * k * cout, -1))
             terms = [(dy * k + dx, dy, dx) for dy in range(k) for dx in range(k)]
             return _shifted_sum(products, terms, cout, (pad, k - 1 - pad)) + self.bias
-        patches = np.empty((k, k, cin, B, H, W), np.float32)
+        patches = _scratch.get("patches", (k, k, cin, B, H, W))
         for dy in range(k):
             for dx in range(k):
                 patches[dy, dx] = xp[:, :, dy : dy + H, dx : dx + W]
@@ -153,11 +184,13 @@ class ConvTransposeCF:
         rows = self.matrix.shape[0]
         if (Hp * Wp - H * W) * cin < COPY_COST * Hp * Wp:  # (COPY_COST)
             xp = _joined(parts, before, after)
-            products = (self.matrix @ xp.reshape(cin, -1)).reshape(rows, *xp.shape[1:])
+            products = _scratch.get("products", (rows, *xp.shape[1:]))
+            np.matmul(self.matrix, xp.reshape(cin, -1), out=products.reshape(rows, -1))
         else:
             x = _joined(parts)
-            products = np.zeros((rows, x.shape[1], Hp, Wp), np.float32)
-            inner = (self.matrix @ x.reshape(cin, -1)).reshape(rows, *x.shape[1:])
+            inner = _scratch.get("inner", (rows, *x.shape[1:]))
+            np.matmul(self.matrix, x.reshape(cin, -1), out=inner.reshape(rows, -1))
+            products = _scratch.get("products", (rows, x.shape[1], Hp, Wp), zero=True)
             products[:, :, before : before + H, before : before + W] = inner
         B = products.shape[1]
         out = np.empty((cout, B, H, s, W, s), np.float32)
