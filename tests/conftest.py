@@ -3,6 +3,7 @@
 import atexit
 import os
 import shutil
+import signal
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -25,8 +26,20 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
+# A suite started in the background of a non-interactive shell inherits Ctrl-C ignored, and so
+# would every command a test starts (an ignored signal stays ignored across exec); the tests that
+# stop a command with Ctrl-C (tests/test_view.py) need it delivered, as from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "data" / "smoke.py"
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto`` (pyproject.toml): one worker a core this process may run on, at most 4 (several
+    tests start multi-process runs of their own)."""
+    return max(1, min(4, len(os.sched_getaffinity(0))))
 
 
 # The smoke data config shrunk to 30 samples in 3 shards (3 objects x 2 poses x 5 scales).

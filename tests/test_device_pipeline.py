@@ -343,22 +343,6 @@ def test_the_step_holds_no_resharding_and_each_device_draws_from_its_share(smoke
     assert result.stdout.strip().endswith("ok")
 
 
-@pytest.mark.slow  # two minutes: three train.py runs of two and one processes, each compiling
-def test_two_processes_build_the_batches_one_process_builds(smoke_data, tmp_path):
-    """Device pipeline: 2 processes x 2 devices train as 1 process x 4 (each process decodes and
-    holds only its own devices' shares), to float32 rounding of the losses."""
-    from test_multihost import losses, run_processes
-
-    flags = ("--config.input_pipeline=device",)
-    one = run_processes(tmp_path / "one", smoke_data, 4, 1, 4, flags)
-    two = run_processes(tmp_path / "two", smoke_data, 4, 2, 2, flags)
-    assert "pairs made on the device" in one[0] and "pairs made on the device" in two[0]
-    a, b = losses(tmp_path / "one"), losses(tmp_path / "two")
-    assert sorted(a) == sorted(b) == [2, 4]
-    for step in a:
-        assert a[step] == pytest.approx(b[step], rel=1e-5), step
-
-
 def test_the_occluder_hides_a_half_plane_of_the_drawn_count(smoke_data):
     """Every hidden pixel lies further along the direction than every visible one, and the
     count is round(fraction n) up to pixels tied at the edge (checked against the host rule)."""

@@ -1,9 +1,12 @@
 """Training over two processes (JAX's multi-controller runtime, CPU collectives through gloo).
 
-Two processes with 4 fake CPU devices each must train as one process with 8: the same global
-batch (each process builds only its rows of it) and the same step, so the same losses; a second
-two-process invocation resumes from the checkpoint the first wrote; and a resume with another
-process count is refused before anything is compiled.
+Two processes with 2 fake CPU devices each must train as one process with 4: the same global
+batch (the device pipeline: each process decodes and holds only its own devices' shares of the
+views and builds only its rows) and the same step, so the same losses; a second two-process
+invocation resumes from the checkpoint the first wrote; and a resume with another process count
+is refused before anything is compiled. (The host pipeline's split of the rows is
+``distributed.local_rows``, below; tests/test_multiprocess_failures.py runs it over two
+processes.)
 """
 
 import json
@@ -20,6 +23,7 @@ from dgcmjax.training.loop import ensure_dataset
 
 SMOKE = REPO / "configs" / "train" / "smoke.py"
 TIMEOUT_S = 600
+DEVICE = ("--config.input_pipeline=device",)  # pairs made inside the jitted step
 
 
 @pytest.fixture(scope="module")
@@ -102,28 +106,29 @@ def losses(workdir) -> dict[int, float]:
     return {r["step"]: r["train/loss"] for r in rows if "train/loss" in r}
 
 
-@pytest.mark.slow  # two to four minutes: three train.py invocations, each compiling
+@pytest.mark.slow  # about two minutes: four train.py invocations (three compile)
 def test_two_processes_train_as_one_and_resume(smoke_data, tmp_path):
     single = tmp_path / "one-process"
-    run_processes(single, smoke_data, 6, processes=1, devices_each=8)
+    run_processes(single, smoke_data, 6, processes=1, devices_each=4, extra=DEVICE)
     reference = losses(single)
     assert sorted(reference) == [2, 4, 6]
 
     multi = tmp_path / "two-processes"
-    outputs = run_processes(multi, smoke_data, 4, processes=2, devices_each=4)
-    assert "8 device(s)" in outputs[0] and "2 processes" in outputs[0]
+    outputs = run_processes(multi, smoke_data, 4, processes=2, devices_each=2, extra=DEVICE)
+    assert "4 device(s)" in outputs[0] and "2 processes" in outputs[0]
     assert "DGCM-Net" not in outputs[1]  # process 1 prints no summaries
+    assert "pairs made on the device" in outputs[0]
     first = losses(multi)
     assert sorted(first) == [2, 4]  # written by process 0 alone, once per step
-    outputs = run_processes(multi, smoke_data, 6, processes=2, devices_each=4)
+    outputs = run_processes(multi, smoke_data, 6, processes=2, devices_each=2, extra=DEVICE)
     assert "resumed" in outputs[0] and "at step 4" in outputs[0]
     resumed = losses(multi)
     for step in (2, 4, 6):
         assert resumed[step] == pytest.approx(reference[step], rel=1e-4), step
 
     refused = subprocess.run(
-        train_command(multi, smoke_data, 8),
-        env=environment(8),
+        train_command(multi, smoke_data, 8, DEVICE),
+        env=environment(4),
         cwd=REPO,
         capture_output=True,
         text=True,
