@@ -7,11 +7,12 @@ down, any yaw) and side ones (approach level, pointing away from the robot withi
 and a few out of reach (metres away, or high above). Each is one grasp solve,
 ``WholeBodyIK.solve_all`` with its default seeds, timed; every success is checked by forward
 kinematics on a fresh ``MjData`` at the returned configuration. Prints and writes the solve time
-median / p90 (milliseconds), the successes, the largest errors and the limits kept.
+median / p90 (milliseconds), the successes, the largest errors, the limits kept and the posture
+cost (the ranking's) of each chosen solution.
 
 ``--before REF`` runs the same benchmark, in the same command, on the solver of git commit REF
 (a detached worktree ``/tmp/ik-bench-<commit>``, this file run there with it first on the path)
-and reports the ratio of the medians.
+and reports the ratio of the medians and how the chosen solutions' posture costs moved.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ N_TOP, N_SIDE = 24, 24  # reachable targets of each kind
 #: Out-of-reach target positions relative to the table centre (metres): to the robot's sides,
 #: far behind the table, high above it.
 UNREACHABLE = ((-0.6, 2.0, 0.4), (-0.6, -2.0, 0.4), (2.5, 0.0, 0.2), (0.0, 0.0, 1.5))
+#: The posture cost that ranks solutions, before and after (IKConfig.posture_weights of the mink
+#: solver and after it): base x, y, yaw, arm lift, flex, roll, wrist flex, wrist roll.
+POSTURE_WEIGHTS = np.array([5.0, 5.0, 1.0, 0.0, 0.1, 0.1, 0.1, 0.1])
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -84,6 +88,7 @@ def _fk_errors(model: mujoco.MjModel, qpos: np.ndarray, T: np.ndarray) -> tuple[
 def benchmark() -> dict:
     """Solve every target once from the home posture; the report (see the module docstring)."""
     from render.objects import make_procedural
+    from robot.hsr import ARM_JOINTS, NEUTRAL
     from robot.ik import WholeBodyIK
     from robot.scene import Scene
 
@@ -95,7 +100,8 @@ def benchmark() -> dict:
     ik.solve_all(cases[0][1], qpos)  # warm-up: first calls allocate
     q_start = hsr.whole_body_q(qpos)
     travel = np.array([0.6, 0.6, math.pi / 2])  # IKConfig.base_travel, before and after
-    reach_ms, far_ms, pos_errs, rot_errs = [], [], [0.0], [0.0]
+    q_ref = np.concatenate([q_start[:3], [NEUTRAL[n] for n in ARM_JOINTS]])
+    reach_ms, far_ms, pos_errs, rot_errs, posture = [], [], [0.0], [0.0], []
     successes = {"top": 0, "side": 0, "unreachable": 0}
     outside_limits = 0
     for kind, T in tqdm(cases, desc="ik bench", unit="target"):
@@ -116,6 +122,7 @@ def benchmark() -> dict:
             pos, rot = _fk_errors(model, full, T)
             pos_errs.append(pos)
             rot_errs.append(rot)
+            posture.append(round(float(POSTURE_WEIGHTS @ (best.qpos - q_ref) ** 2), 6))
     scene.close()
     return {
         "reachable_targets": N_TOP + N_SIDE,
@@ -130,6 +137,8 @@ def benchmark() -> dict:
         "max_position_error_m": float(max(pos_errs)),
         "max_rotation_error_deg": math.degrees(max(rot_errs)),
         "solutions_outside_limits": int(outside_limits),
+        "posture_cost_mean": round(float(np.mean(posture)), 6),
+        "posture_costs": posture,  # of each reached target's chosen solution, in order
     }
 
 
@@ -159,6 +168,21 @@ def benchmark_at(commit: str) -> dict:
     return {**report, "commit": commit[:12]}  # the worktree's, not the checkout's HEAD
 
 
+def _posture_change(before: list[float], after: list[float]) -> dict:
+    """How the chosen solutions' posture costs moved, target by target (when both reached the
+    same targets): how many rose or fell by over 1e-3, and the largest rise, absolute and
+    relative."""
+    if len(before) != len(after):
+        return {}
+    diff = np.asarray(after) - np.asarray(before)
+    return {
+        "posture_cost_rose": int(np.sum(diff > 1e-3)),
+        "posture_cost_fell": int(np.sum(diff < -1e-3)),
+        "posture_cost_largest_rise": round(float(diff.max()), 6),
+        "posture_cost_largest_rise_rel": round(float(np.max(diff / np.maximum(before, 1e-9))), 6),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m robot.ik_bench",
@@ -184,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             "after": report,
             "before": before,
             "speedup_median": round(before["solve_ms_median"] / report["solve_ms_median"], 1),
+            **_posture_change(before["posture_costs"], report["posture_costs"]),
         }
     print(json.dumps(report, indent=1))
     if args.json:

@@ -13,6 +13,7 @@ from render.objects import make_procedural
 from robot.hsr import WHOLE_BODY_JOINTS
 from robot.ik import IKConfig, WholeBodyIK
 from robot.ik_bench import targets
+from robot.ik_step import box_qp, right_jacobian_inverse, rotation_log
 from robot.scene import Scene
 
 
@@ -157,3 +158,75 @@ def test_a_single_seed_solve_stays_near_its_seed(scene, ik):
     step = ik.solve(back, start, seeds=[grasp.qpos], reference=grasp.qpos)
     assert step.success
     assert np.max(np.abs(step.qpos - grasp.qpos)) < 0.3
+
+
+def test_box_qp_matches_daqp_and_stays_feasible():
+    """robot.ik_step's active-set QP against daqp (a second solver) on random box QPs."""
+    daqp = pytest.importorskip("daqp")
+    rng = np.random.default_rng(0)
+    for k in range(200):
+        M = rng.normal(size=(8, 8))
+        H, c = M @ M.T + 1e-3 * np.eye(8), 3.0 * rng.normal(size=8)
+        lo, hi = -rng.uniform(0.0, 1.0, 8), rng.uniform(0.0, 1.0, 8)
+        lo[0] = 0.0 if k % 3 == 0 else lo[0]  # a variable at its bound where it starts
+        x = np.zeros(8)
+        box_qp(H, c, lo, hi, x)
+        ref, _, flag, _ = daqp.solve(H, c, np.zeros((0, 8)), hi, lo, np.zeros(8, np.int32))
+        assert flag == 1
+        np.testing.assert_allclose(x, ref, atol=1e-9)
+        assert np.all(x >= lo) and np.all(x <= hi)
+
+
+def test_rotation_log_and_its_jacobian_against_finite_differences():
+    rng = np.random.default_rng(1)
+    for k in range(100):
+        axis = rng.normal(size=3)
+        angle = math.pi - 1e-6 if k == 0 else rng.uniform(0.0, math.pi - 0.05)
+        phi = axis / np.linalg.norm(axis) * angle
+        quat = np.empty(4)
+        mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+        R = np.empty(9)
+        mujoco.mju_quat2Mat(R, quat)
+        R = R.reshape(3, 3)
+        np.testing.assert_allclose(rotation_log(R), phi, atol=1e-8)
+        if k == 0:
+            continue
+        d = 1e-6 * rng.normal(size=3)  # log(R exp(d)) = phi + Jr^-1(phi) d + O(d^2)
+        dq, dR = np.empty(4), np.empty(9)
+        mujoco.mju_axisAngle2Quat(dq, d / np.linalg.norm(d), np.linalg.norm(d))
+        mujoco.mju_quat2Mat(dR, dq)
+        moved = rotation_log(R @ dR.reshape(3, 3))
+        np.testing.assert_allclose(moved, phi + right_jacobian_inverse(phi) @ d, atol=1e-10)
+
+
+def test_solutions_minimise_the_posture_cost_on_the_target_pose(scene, ik):
+    """First-order optimality of the chosen configuration, from forward kinematics on a fresh
+    MjData: where no limit is near, the posture cost's gradient has no component in the null
+    space of the site's 6 x 8 Jacobian (moving along it keeps the pose and lowers nothing): within
+    3% of the gradient here, the redundancy settled to steps of 1e-3 (stopping at the first state
+    within tolerance instead, ``polish_iterations=1``, leaves 16%)."""
+    scene.reset(0)
+    qpos = scene.data.qpos.copy()
+    hsr, cfg = scene.hsr, ik.config
+    q_start = hsr.whole_body_q(qpos)
+    q_ref = np.concatenate([q_start[:3], cfg.reference_arm])
+    w = np.asarray(cfg.posture_weights)
+    lower, upper = hsr.wb_lower.copy(), hsr.wb_upper.copy()
+    lower[:3], upper[:3] = q_start[:3] - cfg.base_travel, q_start[:3] + cfg.base_travel
+    checked = 0
+    for T in [*_cases(scene, "top", 6), *_cases(scene, "side", 6)]:
+        q = ik.solve(T, qpos).qpos
+        if np.min(np.minimum(q - lower, upper - q)) < 0.02:
+            continue  # a limit in reach: the optimum is a KKT point with its multiplier
+        data = mujoco.MjData(scene.model)
+        data.qpos[:] = hsr.with_whole_body_q(qpos, q)
+        mujoco.mj_kinematics(scene.model, data)
+        mujoco.mj_comPos(scene.model, data)
+        jacp, jacr = np.zeros((3, scene.model.nv)), np.zeros((3, scene.model.nv))
+        mujoco.mj_jacSite(scene.model, data, jacp, jacr, hsr.site_id)
+        J = np.vstack([jacp, jacr])[:, hsr.wb_dof_adr]
+        null = np.linalg.svd(J)[2][6:]  # (2, 8) orthonormal basis of the null space
+        gradient = 2.0 * w * (q - q_ref)
+        assert np.linalg.norm(null @ gradient) < 0.03 * max(np.linalg.norm(gradient), 1e-3)
+        checked += 1
+    assert checked >= 6
