@@ -57,10 +57,11 @@ def chromium() -> str:
     )
 
 
-def screenshot(url: str, out: Path, accept, tries: int = 3) -> np.ndarray:
+def screenshot(url: str, out: Path, accept, tries: int = 5) -> np.ndarray:
     """(H, W, 3) uint8 screenshot of ``url`` in headless Chromium (software WebGL), taken again
     (up to ``tries`` times) until ``accept(image)`` holds: a browser started on a loaded machine
-    can give up before the page has drawn. Every browser process is killed before returning."""
+    (the suite's other workers) can give up before the page has drawn. Every browser process is
+    killed before returning."""
     image = None
     for attempt in range(tries):
         png = out / f"shot-{attempt}.png"
