@@ -290,6 +290,17 @@ device = collectives(step.lower(state, views.arrays).compile())
 local = device_pipeline.make_device_step(graphdef, optimizer, mesh, views, config.seed, "device")
 local_counts = collectives(local.lower(state, views.arrays).compile())
 print("COLLECTIVES " + json.dumps({"host": host, "device": device, "local": local_counts}))
+# The averages travel as one buffer a dtype: the same values, dtypes and shapes as lax.pmean's
+# leaf by leaf.
+tree = {"w": np.arange(24.0, dtype=np.float32).reshape(2, 3, 4), "b": np.ones((2, 2), np.float32),
+        "n": np.array([[1, 2], [3, 5]], np.int32)}
+spec = jax.sharding.PartitionSpec("data")
+mapped = lambda f: jax.jit(jax.shard_map(f, mesh=mesh, in_specs=spec,
+                                         out_specs=jax.sharding.PartitionSpec(), check_vma=False))
+flat = mapped(train_step.mean_over_devices)(tree)
+leafwise = mapped(lambda t: jax.lax.pmean(t, "data"))(tree)
+for a, b in zip(jax.tree.leaves(flat), jax.tree.leaves(leafwise), strict=True):
+    assert a.dtype == b.dtype and a.shape == b.shape and (np.asarray(a) == np.asarray(b)).all()
 rows = jax.device_get(device_pipeline.make_pipeline_fn(mesh, views, config.seed)(views.arrays, 0))
 params, stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
 new, metrics = local(state, views.arrays)

@@ -203,8 +203,20 @@ def make_step(
 
 
 def mean_over_devices(tree):
-    """``tree`` averaged over the ``data`` axis (inside ``shard_map``)."""
-    return jax.lax.pmean(tree, "data")
+    """``tree`` averaged over the ``data`` axis (inside ``shard_map``), as one contiguous buffer
+    a dtype: an all-reduce of many operands pays each operand's round trip (gloo, between
+    processes), one of the same values concatenated pays one."""
+    leaves, treedef = jax.tree.flatten(tree)
+    out = list(leaves)
+    for dtype in dict.fromkeys(jnp.result_type(x) for x in leaves):
+        group = [i for i, x in enumerate(leaves) if jnp.result_type(x) == dtype]
+        flat = jax.lax.pmean(jnp.concatenate([jnp.ravel(leaves[i]) for i in group]), "data")
+        start = 0
+        for i in group:
+            size = int(np.size(leaves[i]))
+            out[i] = flat[start : start + size].reshape(np.shape(leaves[i]))
+            start += size
+    return jax.tree.unflatten(treedef, out)
 
 
 def make_sharded_step(
