@@ -32,7 +32,9 @@ fractions); ``rounds`` lists every round's own.
 ``--processes N`` measures instead 1 process x N devices against N processes x 1 device on
 127.0.0.1, the same global batch (:mod:`dgcmjax.training.throughput_processes`):
 ``processes_N_over_1`` (the ratio of pairs/s), ``collectives`` (counts by kind in the compiled
-step of the N-process run) and each run's figures.
+step of the N-process run), ``independent_N_over_1`` (N single-device processes with 1/N of the
+batch each, timed over one window and never communicating: the ratio no collective could beat
+on these cores) and each run's figures.
 """
 
 from __future__ import annotations
