@@ -2,20 +2,25 @@
 
 Segmentation (``robot/segmentation.py``) leaves out every point lower than ``min_height`` (6 mm)
 above the table: the contact band, where table and object cannot be told apart by height alone
-through the sensor's noise. With ``keep_bottom`` the cluster is continued down to the table:
+through the sensor's noise. With ``keep_bottom`` the cluster is continued down to the table; a
+band pixel (height below ``min_height``) joins the mask when all three hold:
 
 1. **Curtain**: every cluster point lower than ``min_height + reach`` (10 mm) is extended straight
-   down (along the plane's normal) to the plane, and the segment is projected into the image.
-2. A band pixel (height in ``[-min_height, min_height)``) that such a segment covers joins the
-   mask, when it is 8-connected in the image to the cluster's pixels through such band pixels.
+   down (along the plane's normal) to the plane; the pixel lies on one such segment's image. The
+   object's wall seen above the band continues down those pixels; the table in front of the
+   wall's foot lies beyond them, and the table under an overhang (a mug's handle, a bowl's rim,
+   the sides of a lying can, whose lowest visible points stand more than a centimetre above the
+   table) under no low point.
+2. **Clearance**: it stands ``sigmas`` (2) robust standard deviations of the band's heights (the
+   table's own noise: 1.4 mm through the head camera's sensor model) above the plane, and at
+   least ``floor`` (0.5 mm: ideal depth). The table under a foot that draws in below the band
+   (the 2-4 mm chamfered feet of cans, bottles and mugs) lies under the curtain too, as low as
+   the table anywhere.
+3. **Image**: it is 8-connected to the cluster's pixels through such band pixels.
 
-The object's wall seen above the band continues down the same pixels; the table in front of the
-wall's foot lies beyond the curtain's image, and the table under an overhang (a mug's handle, a
-bowl's rim, the sides of a lying can, whose lowest visible points stand more than a centimetre
-above the table) is under no low point. Pixels without a return (the projector's shadow,
-dropouts) are never added: they hold no point. What still comes back wrongly: the table under
-a wall that flares out within its lowest ``reach`` above the band, and the pixels the noise
-pushes across the wall's foot.
+Pixels without a return (the projector's shadow, dropouts) are never added: they hold no point.
+What still comes back wrongly: table pixels under the curtain that the noise lifts above the
+clearance. What stays lost: the bottom below the clearance (through the sensor about 3 mm).
 
 Frames and units: OpenCV camera frame, metres, pixels (centres at +0.5); a plane is
 ``(a, b, c, d)`` with a unit normal towards the camera (``robot.plane``).
@@ -59,6 +64,7 @@ def bottom_points(
     min_height: float,
     reach: float = FOOT_REACH_M,
     sigmas: float = CLEARANCE_SIGMAS,
+    floor: float = MIN_CLEARANCE_M,
 ) -> np.ndarray:
     """The contact-band points that belong to the object (module docstring).
 
@@ -69,8 +75,8 @@ def bottom_points(
         chosen: (N,) bool the object's cluster among ``points``.
         min_height: the contact band's top, metres (segmentation's ``min_height``).
         reach: the curtain hangs from cluster points lower than ``min_height + reach``, metres.
-        sigmas: band points lower than this many robust deviations of the band's heights
-            (the table's noise) above the plane, or than ``MIN_CLEARANCE_M``, stay out.
+        sigmas, floor: band points lower than ``sigmas`` robust deviations of the band's
+            heights (the table's noise) above the plane, or than ``floor`` metres, stay out.
 
     Returns:
         (N,) bool band points to add to ``chosen`` (none of them in it).
@@ -82,7 +88,7 @@ def bottom_points(
         return np.zeros(len(points), dtype=bool)
     table = height[band]
     spread = 1.4826 * np.median(np.abs(table - np.median(table)))  # robust standard deviation
-    band &= height >= max(sigmas * spread, MIN_CLEARANCE_M)
+    band &= height >= max(sigmas * spread, floor)
     band &= curtain(points[low], K, plane, valid.shape)[valid]
     image = np.zeros(valid.shape, dtype=bool)
     image[valid] = band | chosen
