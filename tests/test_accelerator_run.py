@@ -12,10 +12,10 @@ from conftest import REPO
 
 from dgcmjax.network.loading import load_model
 
-# The call's limit: the run's own margin (60 s), generation and the bench (about 90 s on two
-# cores, most of it compiling) and training's start, evaluation and export (about 50 s) leave
-# about 20 s of steps sized from the bench's step time.
-MINUTES = 3.5
+# The call's limit: the run's own margin (60 s), generation and the bench (about 90 s alone on
+# two cores, most of it compiling; 185 s measured beside the suite's other worker) and training's
+# start, evaluation and export (about 30 s) leave some steps sized from the bench's step time.
+MINUTES = 4.5
 
 
 @pytest.mark.slow  # under three minutes: every stage of the run
