@@ -172,8 +172,6 @@ def compare(
 ) -> dict:
     """1 process x ``processes`` devices, then ``processes`` processes x 1 device, then
     ``processes`` independent processes of 1 device and 1/``processes`` of the batch each."""
-    (one,) = _run(config, data, steps, 1, processes, overrides, timeout_s)
-    (many,) = _run(config, data, steps, processes, 1, overrides, timeout_s)
     c = load_config(config, list(overrides))
     if c.batch_positive % processes or c.batch_negative % processes:
         raise ValueError(
@@ -183,6 +181,8 @@ def compare(
         f"--config.batch_positive={c.batch_positive // processes}",
         f"--config.batch_negative={c.batch_negative // processes}",
     ]
+    (one,) = _run(config, data, steps, 1, processes, overrides, timeout_s)
+    (many,) = _run(config, data, steps, processes, 1, overrides, timeout_s)
     alone = _run(config, data, steps, processes, 1, [*overrides, *share], timeout_s, True)
     return {
         f"processes_{processes}_over_1": many["pairs_per_s"] / one["pairs_per_s"],
