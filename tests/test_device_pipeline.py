@@ -137,6 +137,26 @@ def test_occluded_fractions_are_uniform_and_the_noise_has_its_sigma(smoke_data):
     assert abs(sigma / 0.01 - 1) < 0.05, sigma
 
 
+def test_the_noise_stream_is_standard_normal_and_uncorrelated():
+    """The noise (a hashed counter stream, not threefry) over 64 rows' images of 64 x 64 x 3:
+    standard normal by a KS test, and no correlation between neighbouring samples, between the
+    two halves drawn from one word, or between rows' streams (bounds: 4 standard errors)."""
+    keys = jax.vmap(lambda r: device_pairs.row_key(0, 3, 0, r))(np.arange(64))
+    draw = jax.jit(jax.vmap(lambda k: device_pairs.gaussian(k, (64, 64, 3))))
+    x = np.asarray(draw(keys), np.float64).reshape(64, -1)
+    # The table's quantiles move the CDF by at most 2^-17, far under the KS resolution here.
+    assert stats.kstest(x.ravel(), "norm").pvalue > 1e-3
+    half = x.shape[1] // 2
+    pairs = {
+        "neighbours": (x[:, :-1], x[:, 1:]),
+        "one word's halves": (x[:, :half], x[:, half:]),
+        "rows": (x[:-1], x[1:]),
+    }
+    for name, (a, b) in pairs.items():
+        r = np.corrcoef(a.ravel(), b.ravel())[0, 1]
+        assert abs(r) < 4 / np.sqrt(a.size), (name, r)
+
+
 def test_negatives_follow_the_half_and_half_rule(smoke_data):
     ds, views, batch = pipeline(
         smoke_data, "--config.batch_positive=8", "--config.batch_negative=512"

@@ -97,7 +97,7 @@ def target(views: Views, i: dict[str, Array], e: Array) -> Array:
 ALONG_SCALE = 2**18  # fixed-point units a pixel of ``along``: exact integer arithmetic
 
 
-def occluder(key: Array, mask: Array, max_fraction: float, steps: int = 32) -> tuple[Array, Array]:
+def occluder(key: Array, mask: Array, max_fraction: float) -> tuple[Array, Array]:
     """(S, S) bool pixels of ``mask`` a half-plane hides, and the fraction drawn for it.
 
     The half-plane holds the ``count`` = round(fraction n) pixels furthest along a random
@@ -125,7 +125,10 @@ def occluder(key: Array, mask: Array, max_fraction: float, steps: int = 32) -> t
     a, b = jnp.where(rows_first, cos, sin), jnp.where(rows_first, sin, cos)
     lines = jnp.where(a < 0, lines[:, ::-1], lines)  # positions counted against the direction
     offset = jnp.where(a < 0, (S - 1) * a, 0)  # along = j |a| + i b + offset on flipped lines
-    suffix = jnp.cumsum(lines[:, ::-1], axis=1, dtype=jnp.int32)[:, ::-1]  # pixels at >= j
+    # Pixels at >= j, as a product with a triangle of ones: a quarter of a reversed cumsum's
+    # cost on a CPU, and exact at any matmul precision (0/1 terms, sums <= S).
+    at_or_after = jnp.tril(jnp.ones((S, S), jnp.float32))
+    suffix = jnp.dot(lines.astype(jnp.float32), at_or_after).astype(jnp.int32)
     suffix = jnp.concatenate([suffix, jnp.zeros((S, 1), jnp.int32)], axis=1)
     line = jnp.arange(S, dtype=jnp.int32)
 
@@ -140,6 +143,7 @@ def occluder(key: Array, mask: Array, max_fraction: float, steps: int = 32) -> t
         return jnp.where(enough, mid, lo), jnp.where(enough, hi, mid)
 
     reach = jnp.int32(2 * S * ALONG_SCALE)  # |along| < sqrt(2) S
+    steps = (4 * S * ALONG_SCALE - 1).bit_length()  # halvings of the 2 reach wide bracket to 1
     lo, _ = jax.lax.fori_loop(0, steps, halve, (-reach, reach))
     rows, cols = jnp.meshgrid(line, line, indexing="ij")
     along = cols * cos + rows * sin
@@ -152,13 +156,31 @@ def _gaussian_quantiles(levels: int = 2**16) -> np.ndarray:
     return special.ndtri((np.arange(levels) + 0.5) / levels).astype(np.float32)
 
 
+def _mix32(x: Array) -> Array:
+    """Wellons' lowbias32: a bijection of uint32 in which every input bit flips about half of the
+    output bits (hash-prospector, bias 0.17)."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def hashed_bits(key: Array, n: int) -> Array:
+    """(n,) uint32 words of ``key``'s stream: a counter hashed twice under two threefry words of
+    the key, ``mix(mix(i ^ k0) + k1)``. A tenth of threefry's cost a word on a CPU (13x measured):
+    for the noise, the pipeline's largest draw, where threefry's strength buys nothing."""
+    k0, k1 = jax.random.bits(key, (2,), jnp.uint32)
+    return _mix32(_mix32(jnp.arange(n, dtype=jnp.uint32) ^ k0) + k1)
+
+
 def gaussian(key: Array, shape: tuple[int, ...]) -> Array:
-    """Standard normal samples by inverse-CDF table: two 16-bit uniforms from each 32-bit word
-    of ``key``'s stream index 2^16 quantiles (the tails beyond 4.3 sigma are cut; variance
-    within 1e-3 of 1). A table lookup costs a fraction of ``jax.random.normal``'s erfinv on a CPU.
+    """Standard normal samples by inverse-CDF table: two 16-bit uniforms from each word of
+    :func:`hashed_bits` index 2^16 quantiles (the tails beyond 4.3 sigma are cut; variance within
+    1e-3 of 1). A table lookup costs a fraction of ``jax.random.normal``'s erfinv on a CPU.
     """
     n = math.prod(shape)
-    bits = jax.random.bits(key, ((n + 1) // 2,), jnp.uint32)
+    bits = hashed_bits(key, (n + 1) // 2)
     index = jnp.concatenate([bits >> 16, bits & 0xFFFF])[:n]
     return jnp.asarray(_gaussian_quantiles())[index].reshape(shape)
 
