@@ -27,7 +27,7 @@ class JaxDGCMNet:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.config, arrays, self.step = read_model_file(self.path)
-        model = DGCMNet(self.config, rngs=nnx.Rngs(0))
+        model = nnx.eval_shape(lambda: DGCMNet(self.config, rngs=nnx.Rngs(0)))  # no init
         graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
         try:
             restore_arrays(params, arrays, "params")
