@@ -14,17 +14,20 @@ from dgcmjax.network.loading import load_model
 
 # The call's limit: the run's own margin (60 s), generation and the bench (about 90 s alone on
 # two cores, most of it compiling; 185 s measured beside the suite's other worker) and training's
-# start, evaluation and export (about 30 s) leave some steps sized from the bench's step time.
+# start, evaluation and export (about 30 s). RESERVE_S, held back for the last of these, leaves
+# the steps a few seconds or none (then the run's minimum of 2): the budget's arithmetic runs
+# without minutes of training that test nothing more.
 MINUTES = 4.5
+RESERVE_S = 120
 
 
-@pytest.mark.slow  # under three minutes: every stage of the run
+@pytest.mark.slow  # about two minutes: every stage of the run
 def test_the_smoke_run_comes_back_in_at_most_eight_small_files(tmp_path):
     out, work = tmp_path / "out", tmp_path / "work"
     env = {**os.environ, "DGCMJAX_ALLOCATOR": "system"}
     done = subprocess.run(
         ["bash", "scripts/accelerator_run.sh", str(out), "--smoke", "--minutes", str(MINUTES)]
-        + ["--workers", "2", "--work", str(work)],
+        + ["--workers", "2", "--work", str(work), "--reserve-s", str(RESERVE_S)],
         cwd=REPO,
         env=env,
         capture_output=True,
