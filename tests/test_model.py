@@ -8,7 +8,7 @@ from flax import nnx
 
 from dgcmjax.network import conv, pooling
 from dgcmjax.network.conv import Conv, SubpixelConvTranspose
-from dgcmjax.network.flax_model import DGCMNet, ModelConfig, initialised
+from dgcmjax.network.flax_model import DGCMNet, ModelConfig
 from dgcmjax.network.padding import max_pool_3x3_s2
 
 
@@ -28,15 +28,6 @@ def test_shapes_follow_the_paper(size, width):
     assert float(jnp.abs(f_i).max()) <= 1.0 and float(jnp.abs(v).max()) <= 1.0  # tanh
     assert [s.shape[1] for s in skips] == [size // 2, size // 4, size // 8, size // 16, size // 32]
     assert skips[2].shape[-1] == cfg.channels(512)  # conv3_x: S/8 x S/8 x 512w
-
-
-def test_initialised_draws_the_weights_of_eager_construction():
-    cfg = ModelConfig(crop_size=64, width=0.125, resnet_blocks=(1, 1))
-    eager = nnx.state(DGCMNet(cfg, rngs=nnx.Rngs(3)))
-    jitted = nnx.state(initialised(cfg, 3))
-    assert jax.tree.structure(eager) == jax.tree.structure(jitted)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_paper_network_size():

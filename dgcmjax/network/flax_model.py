@@ -295,15 +295,3 @@ class DGCMNet(nnx.Module):
         skips_i = [grouped.head(grouped.split(s, [B, B], groups)[0], P, groups) for s in skips]
         v = self.decoder(code, skips_i, skips_e)
         return f_i, f_e, v
-
-
-def initialised(cfg: ModelConfig, seed: int, dtype: Any = "float32") -> DGCMNet:
-    """``DGCMNet(cfg, rngs=nnx.Rngs(seed), dtype=dtype)``, its weights drawn in one compiled
-    program: the same values as that eager construction, which compiles a program for each
-    initializer's shape (smoke network on a CPU: 16 s eager, 10 s here)."""
-
-    def make() -> DGCMNet:
-        return DGCMNet(cfg, rngs=nnx.Rngs(seed), dtype=dtype)
-
-    graphdef = nnx.graphdef(nnx.eval_shape(make))
-    return nnx.merge(graphdef, jax.jit(lambda: nnx.state(make()))())

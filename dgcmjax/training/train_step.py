@@ -29,7 +29,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dgcmjax.network import grouped, xla_cpu
-from dgcmjax.network.flax_model import DGCMNet, ModelConfig, initialised
+from dgcmjax.network.flax_model import DGCMNet, ModelConfig
 from dgcmjax.training import losses
 
 State = dict[str, Any]
@@ -74,7 +74,7 @@ def build(config: ml_collections.ConfigDict, init_weights: bool = True):
     """
     cfg = model_config(config)
     dtype = config.get("compute_dtype", ADDED_FIELDS["compute_dtype"])
-    model = initialised(cfg, config.seed, dtype)
+    model = DGCMNet(cfg, rngs=nnx.Rngs(config.seed), dtype=dtype)
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     weights = config.get("imagenet_weights", "")
     if init_weights and weights:
