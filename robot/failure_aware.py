@@ -61,3 +61,14 @@ class FailureAware:
         return replace(
             proposals, candidates=tried_last(proposals.candidates, bad), timings_ms=timings
         )
+
+    def remember_failure(self, record, recorder) -> bool:
+        """Store ``record``'s attempt (a trial's or a clutter attempt's: ``success``, ``reason``,
+        ``T_world_grasp`` in the world frame, ``width`` in metres) when it failed with its grasp
+        executed, through ``recorder(observation, T_cam_grasp, width) -> stored``, in the camera
+        frame of what the last proposal saw; whether it was stored."""
+        executed = record.T_world_grasp is not None and record.reason != "error"
+        if record.success or not executed or self.last_T_world_camera is None:
+            return False
+        T_cam = np.linalg.inv(self.last_T_world_camera) @ np.asarray(record.T_world_grasp)
+        return bool(recorder(self.last_observation, T_cam, float(record.width)))

@@ -179,3 +179,40 @@ def test_transfer_accuracy_scores_every_query_and_leaves_the_instance_out(tmp_pa
     assert all(r["nearest_object"] != r["object_id"] for r in left_out)
     everything = report["results"]["all"]["1"]["records"]
     assert sum(r["correct"] for r in everything) >= 8, everything
+
+
+def test_clutter_stores_a_failure_and_tries_its_repeat_last(tmp_path, monkeypatch):
+    """``evaluate.py clutter --config.learn_from_failures=True`` with every execution faked to
+    miss, so the scene never changes: the first attempt's grasp is stored as a failure in the
+    run's copy of the experience (the prior keeps none), and the second attempt, on the same
+    objects seen again, puts the candidate that repeats it last."""
+    from robot.clutter import episode
+    from robot.execution.config import GraspOutcome
+
+    def miss(scene, T_world, width, observer=None):
+        return GraspOutcome(False, "missed", float("nan"), 0.0, detail="faked")
+
+    monkeypatch.setattr(episode, "execute_grasp", miss)
+    out, summary_path = tmp_path / "clutter", tmp_path / "clutter.json"
+    flags = ["--config.objects=can,mug", "--config.target_instances=(5,)"]
+    flags += ["--config.experience_instances=(0,)", "--config.experience_views=1"]
+    flags += ["--config.experience_trials=0", "--config.experience_grasps=top"]
+    flags += ["--config.kinds=packed", "--config.scenes=1", "--config.objects_per_scene=2"]
+    flags += ["--config.learn_from_failures=True"]
+    config = str(REPO / "configs" / "trials" / "clutter.py")
+    argv = ["clutter", "--config", config, "--method", "dgcm", "--out", str(out)]
+    assert evaluate.main([*argv, "--json", str(summary_path), *flags]) == 0
+    summary = json.loads(summary_path.read_text())
+    assert summary["learn_from_failures"] is True
+    (record,) = [json.loads(line) for line in (out / "clutter-dgcm-depth-failures.jsonl").open()]
+    first, second = record["attempts"]  # two failures in a row end the episode
+    assert first["reason"] == second["reason"] == "missed"
+    assert first["failure_stored"] and second["failure_stored"]
+    assert first["demoted"] == 0 and second["demoted"] >= 1
+    assert summary["packed"]["failures_stored"] == 2
+    fingerprint = model_fingerprint(BUNDLED_MODEL)
+    with ExperienceDB.open(out / "experiences", fingerprint) as prior:
+        assert {g.outcome for g in prior.groups()} == {"succeeded"}
+    with ExperienceDB.open(out / "clutter-dgcm-depth-failures-experiences", fingerprint) as db:
+        failed = {g.source for g in db.groups() if g.outcome == "failed"}
+    assert failed == {"trial:packed/0/0", "trial:packed/0/1"}

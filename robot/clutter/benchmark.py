@@ -5,6 +5,12 @@ meshes; the same objects, layouts and seeds for every method. Episode records ar
 ``OUT/clutter-<method>-<segmentation>.jsonl`` as scenes finish (a rerun resumes; only under the
 settings it was started with); the summary holds GSR and DR per kind, and for DGCM-Net's methods
 the nearest feature distance in clutter against the same objects alone on the table.
+
+With ``config.learn_from_failures`` (DGCM-Net's methods) every failed attempt whose grasp was
+executed is stored as a negative experience in the run's own copy of the prior experience
+(``OUT/<stem>-experiences``; the prior stays as it was), and every later proposal, in that scene
+and the next ones, tries the candidates that repeat a stored failure last
+(:class:`robot.failure_aware.FailureAware`).
 """
 
 from __future__ import annotations
@@ -18,13 +24,19 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from dgcmjax.experience.failures import FailureMemory
 from render.objects import ObjectModel
-from robot.clutter.episode import EpisodeRecord, run_episode
+from robot.clutter.episode import Attempt, EpisodeRecord, run_episode
 from robot.clutter.layout import KINDS, lay_out
 from robot.clutter.metrics import clutter_table, occlusion_table
 from robot.clutter.perception import SEGMENTATIONS
 from robot.clutter.scene import ClutterScene
-from robot.experiments.prior_experience import load_model_and_store, observe_on_table
+from robot.experiments.prior_experience import (
+    failure_recorder,
+    load_model_and_store,
+    observe_on_table,
+    open_or_create_database,
+)
 from robot.experiments.records import (
     ATTEMPT_FIELDS,
     RecordLog,
@@ -33,6 +45,7 @@ from robot.experiments.records import (
     transfer_settings,
 )
 from robot.experiments.video import write_gif
+from robot.failure_aware import FailureAware
 from robot.methods import MODEL_METHODS, make_method
 from robot.scene import Scene
 from robot.segmentation import SegmentationError
@@ -46,6 +59,7 @@ CLUTTER_FIELDS = (
     "max_failures",
     "extra_attempts",
     "segmentation",
+    "learn_from_failures",
 )
 
 
@@ -67,6 +81,22 @@ def check_config(config: ml_collections.ConfigDict) -> list[str]:
     if len(config.area) != 2 or min(config.area) <= 0:
         raise ValueError(f"--config.area={config.area}: give two positive side lengths (m)")
     return kinds
+
+
+def failure_keeper(method: FailureAware, db, model, scene: ClutterScene, trial_id: str):
+    """An ``after_attempt`` callback of :func:`run_episode`: it notes how many candidates of the
+    cluster grasped repeated a stored failure, and stores a failed attempt's executed grasp as a
+    negative experience of the object it aimed at (the ground truth names the record only)."""
+
+    def keep(attempt: Attempt) -> None:
+        attempt.demoted = method.last_rejected
+        if attempt.target is None:
+            return
+        obj = next(o for o in scene.objects if o.object_id == attempt.target)
+        recorder = failure_recorder(db, model, obj, f"{trial_id}/{attempt.index}")
+        attempt.failure_stored = method.remember_failure(attempt, recorder)
+
+    return keep
 
 
 def scene_objects(pool: list[ObjectModel], count: int, seed: int, index: int) -> list[ObjectModel]:
@@ -117,6 +147,17 @@ def isolated_distances(
     return known
 
 
+def learning_copy(store, model, model_path: str, directory: Path):
+    """The run's experience database in ``directory``: the prior ``store``'s rows copied in once,
+    then the failures the run stores (a resumed run finds them there)."""
+    db = open_or_create_database(directory, model, Path(model_path))
+    if len(db) == 0:
+        snapshot = store.export(directory.with_name(directory.name + "-prior.sqlite"))
+        db.import_file(snapshot)
+        snapshot.unlink()
+    return db
+
+
 def run_clutter(
     config: ml_collections.ConfigDict,
     method_name: str,
@@ -144,9 +185,15 @@ def run_clutter(
         pool=[o.object_id for o in pool],
         model=model_fingerprint(model_path) if uses_model else None,
     )
+    learn = bool(config.learn_from_failures) and method_name in MODEL_METHODS
     stem = f"clutter-{file_slug(method_name)}-{config.segmentation}"
+    stem += "-failures" if learn else ""
     log = RecordLog(out / f"{stem}.jsonl", settings)  # before any work
     model, store = load_model_and_store(config, method_name, model_path, out)
+    if learn:
+        prior, store = store, learning_copy(store, model, model_path, out / f"{stem}-experiences")
+        prior.close()
+        memory = FailureMemory(model, store, settings=transfer_settings(config))
     method = make_method(method_name, model, store, transfer_settings(config))
     frames: list[np.ndarray] = []
     started, ran = time.perf_counter(), 0
@@ -160,6 +207,10 @@ def run_clutter(
             film = video is not None and not frames
             with ClutterScene(chosen, kind, tuple(config.area), arrange=lay_out) as scene:
                 calls = iter(range(1 << 62))
+                acting, after_attempt = method, None
+                if learn:
+                    acting = FailureAware(method, memory, camera_pose=scene.T_world_camera)
+                    after_attempt = failure_keeper(acting, store, model, scene, trial_id)
 
                 def observer(phase: str, scene=scene, film=film, calls=calls) -> None:
                     # every third observation: 10 frames a simulated second
@@ -178,7 +229,7 @@ def run_clutter(
                 )
                 run_episode(
                     scene,
-                    method,
+                    acting,
                     record,
                     noise=config.depth_noise,
                     max_candidates=config.max_candidates,
@@ -186,6 +237,7 @@ def run_clutter(
                     extra_attempts=config.extra_attempts,
                     keep_bottom=config.keep_bottom,
                     observer=observer,
+                    after_attempt=after_attempt,
                 )
             log.append(record)
             ran += 1
@@ -194,9 +246,17 @@ def run_clutter(
             bar.set_postfix(kind=kind, gsr=f"{done['gsr']:.2f}", dr=f"{done['dr']:.2f}")
     bar.close()
     records = [log.records[f"{k}/{i}"] for k in kinds for i in range(len(layouts))]
-    summary: dict = {"method": method_name, "segmentation": config.segmentation}
+    summary: dict = {
+        "method": method_name,
+        "segmentation": config.segmentation,
+        "learn_from_failures": learn,
+    }
     for kind in kinds:
         summary[kind] = clutter_table(r for r in records if r["kind"] == kind)
+        if learn:
+            made = [a for r in records if r["kind"] == kind for a in r["attempts"]]
+            summary[kind]["failures_stored"] = sum(bool(a.get("failure_stored")) for a in made)
+            summary[kind]["candidates_demoted"] = sum(a.get("demoted", 0) for a in made)
     if method_name in MODEL_METHODS:
         used = {o.object_id: o for chosen in layouts for o in chosen}
         isolated = isolated_distances(

@@ -58,6 +58,8 @@ class Attempt:
     T_world_grasp: list | None = None
     detail: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
+    demoted: int = 0  # candidates of the cluster grasped put last as repeats of stored failures
+    failure_stored: bool = False  # this failed attempt was stored as a negative experience
 
 
 @dataclass
@@ -240,10 +242,12 @@ def run_episode(
     extra_attempts: int = 2,
     keep_bottom: bool = False,
     observer: Callable[[str], None] | None = None,
+    after_attempt: Callable[[Attempt], None] | None = None,
 ) -> EpisodeRecord:
     """Lay ``scene`` out for ``record.seed`` and run the episode into ``record`` (its attempts,
     the objects removed and fallen, why it ended); ``observer`` as ``execute_grasp``'s,
-    ``keep_bottom`` as ``segment_object``'s."""
+    ``keep_bottom`` as ``segment_object``'s; ``after_attempt`` sees each attempt as it ends
+    (before the next is made) and may fill in its fields."""
     t = time.perf_counter()
     try:
         scene.reset(record.seed)
@@ -252,7 +256,7 @@ def run_episode(
         return record
 
     def attempt(k: int) -> Attempt:
-        return attempt_grasp(
+        made = attempt_grasp(
             scene,
             method,
             k,
@@ -263,6 +267,9 @@ def run_episode(
             keep_bottom=keep_bottom,
             observer=observer,
         )
+        if after_attempt is not None:
+            after_attempt(made)
+        return made
 
     attempts, record.ended = run_attempts(
         len(scene.objects), attempt, lambda: int(scene.in_scene.sum()), max_failures, extra_attempts

@@ -32,7 +32,7 @@ from robot.experiments.records import (
 from robot.experiments.trials import trial_seed
 from robot.methods import make_method
 from robot.scene import Scene
-from robot.trial import TrialRecord, run_trial
+from robot.trial import run_trial
 
 RATE_WINDOW = 10  # the target: success over the ten attempts after the second success
 
@@ -61,17 +61,6 @@ def attempts_to_first_success(successes: Sequence[bool]) -> int:
     """1 + the index of the first success; an object never grasped counts its attempts + 1 (a
     lower bound on what it would need)."""
     return next((k + 1 for k, s in enumerate(successes) if s), len(successes) + 1)
-
-
-def store_failure(method, record: TrialRecord, recorder) -> bool:
-    """Store a failed attempt whose grasp was executed (``record.T_world_grasp``, world frame)
-    through ``recorder(observation, T_cam_grasp, width) -> stored``, in the camera frame of what ``method``
-    (a :class:`robot.failure_aware.FailureAware`) last saw; whether it was stored."""
-    executed = record.T_world_grasp is not None and record.reason != "error"
-    if record.success or not executed or method.last_T_world_camera is None:
-        return False
-    T_cam = np.linalg.inv(method.last_T_world_camera) @ np.asarray(record.T_world_grasp)
-    return bool(recorder(method.last_observation, T_cam, float(record.width)))
 
 
 def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Path) -> dict:
@@ -137,7 +126,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
             extra = {}
             if learn:
                 recorder = failure_recorder(db, model, obj, trial_id)
-                extra["failure_stored"] = store_failure(method, record, recorder)
+                extra["failure_stored"] = method.remember_failure(record, recorder)
                 extra["rejected"] = method.last_rejected
             log.append(record, extra)
             method.record_outcome(record.proposer, bool(record.success))

@@ -103,7 +103,7 @@ PRIOR_FIELDS = (
 )
 #: Fields added to the kept settings after results had kept theirs, with the value all earlier
 #: results were made at: a result that did not record one resumes while it is that value.
-ADDED_SETTINGS = {"keep_bottom": False}
+ADDED_SETTINGS = {"keep_bottom": False, "learn_from_failures": False}
 
 
 def run_settings(config: ml_collections.ConfigDict, fields: Sequence[str], **extra) -> dict:
