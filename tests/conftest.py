@@ -37,10 +37,9 @@ SMOKE = REPO / "configs" / "data" / "smoke.py"
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    """``-n auto`` (pyproject.toml): one worker a core this process may run on and one more, at
-    most 4 (several tests start multi-process runs of their own). The extra worker fills the
-    time the others spend waiting: on processes starting, on a peer's timeout, on a browser."""
-    return max(2, min(4, len(os.sched_getaffinity(0)) + 1))
+    """``-n auto`` (pyproject.toml): one worker a core this process may run on, at most 4 (several
+    tests start multi-process runs of their own)."""
+    return max(1, min(4, len(os.sched_getaffinity(0))))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
