@@ -89,7 +89,7 @@ def failure_keeper(method: FailureAware, db, model, scene: ClutterScene, trial_i
     negative experience of the object it aimed at (the ground truth names the record only)."""
 
     def keep(attempt: Attempt) -> None:
-        attempt.demoted = method.last_rejected
+        attempt.demoted, method.last_rejected = method.last_rejected, 0  # 0 if it proposed none
         if attempt.target is None:
             return
         obj = next(o for o in scene.objects if o.object_id == attempt.target)
@@ -185,7 +185,12 @@ def run_clutter(
         pool=[o.object_id for o in pool],
         model=model_fingerprint(model_path) if uses_model else None,
     )
-    learn = bool(config.learn_from_failures) and method_name in MODEL_METHODS
+    learn = bool(config.learn_from_failures)
+    if learn and method_name not in MODEL_METHODS:
+        raise ValueError(
+            f"--config.learn_from_failures=True carries failures with DGCM-Net: use it with "
+            f"--method {' or '.join(MODEL_METHODS)}, not {method_name!r}"
+        )
     stem = f"clutter-{file_slug(method_name)}-{config.segmentation}"
     stem += "-failures" if learn else ""
     log = RecordLog(out / f"{stem}.jsonl", settings)  # before any work
