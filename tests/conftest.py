@@ -47,8 +47,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     (one a file, ``--dist loadfile``) start on the minutes-long files and fill the end with the
     short ones, instead of one worker finishing a long file alone."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    order = {id(item): k for k, item in enumerate(items)}
-    items.sort(key=lambda item: (item.path not in slow_files, order[id(item)]))
+    items.sort(key=lambda item: item.path not in slow_files)  # a stable sort keeps the order
 
 
 # The smoke data config shrunk to 30 samples in 3 shards (3 objects x 2 poses x 5 scales).
