@@ -39,6 +39,7 @@ on these cores) and each run's figures.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import tempfile
@@ -62,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--rounds", type=int, default=3, help="alternating rounds of steps and matmul (median)"
     )
-    parser.add_argument("--workdir", default=None, help="where <workdir>/data lives (temp)")
+    parser.add_argument(
+        "--workdir",
+        default=None,
+        help="where <workdir>/data lives (default: a temporary directory, removed after)",
+    )
     parser.add_argument(
         "--loader-workers", type=int, default=2, help="loader processes to compare with one"
     )
@@ -75,18 +80,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(rest)
     config = load_config(args.config, overrides)
-    workdir = Path(args.workdir or tempfile.mkdtemp(prefix="dgcm-bench-"))
     if args.steps < 1 or args.rounds < 1 or args.loader_workers < 1:
         parser.error("--steps, --rounds and --loader-workers must be at least 1")
-    if args.processes is not None:
-        if args.processes < 2:
-            parser.error("--processes must be at least 2")
-        data = ensure_dataset(config, workdir).root
-        report = compare(str(args.config), data, args.steps, args.processes, overrides)
-    else:
-        report = run(
-            config, args.steps, workdir, args.rounds, args.loader_workers, args.loader_only
+    if args.processes is not None and args.processes < 2:
+        parser.error("--processes must be at least 2")
+    with contextlib.ExitStack() as stack:  # a temporary workdir goes when the bench ends
+        workdir = Path(
+            args.workdir or stack.enter_context(tempfile.TemporaryDirectory(prefix="dgcm-bench-"))
         )
+        if args.processes is not None:
+            data = ensure_dataset(config, workdir).root
+            report = compare(str(args.config), data, args.steps, args.processes, overrides)
+        else:
+            report = run(
+                config, args.steps, workdir, args.rounds, args.loader_workers, args.loader_only
+            )
     text = json.dumps(report, indent=2)
     print(text)
     if args.json:
