@@ -16,6 +16,8 @@ import pytest
 from configs.loader import load_config
 from dgcmjax.network.bundled import BUNDLED_MODEL  # noqa: F401 (tests import it from here)
 
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
 # One persistent XLA compilation cache for the session (set before any test module imports JAX),
 # in-process and in the subprocesses the tests start (they inherit the environment): the same
 # smoke network is compiled by many tests and commands, and building a model runs a few hundred
@@ -25,6 +27,11 @@ atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The tests' programs are compiled at XLA's backend optimisation level 0: the same programs (the
+# same HLO, its semantics), LLVM's optimisation left out: 38 % less CPU for a cold smoke training
+# run and 12 % slower steps. The speed figures come from the benchmark commands, run as users run
+# them; tests that set a fake device count append theirs to these flags.
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 # A suite started in the background of a non-interactive shell inherits Ctrl-C ignored, and so
 # would every command a test starts (an ignored signal stays ignored across exec); the tests that

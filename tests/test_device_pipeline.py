@@ -276,7 +276,7 @@ def test_views_over_the_budget_go_in_windows_or_are_refused(smoke_data, tmp_path
 
 TWO_DEVICES = r"""
 import os
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
 import collections, json, re, sys
 import jax, numpy as np
 from configs.loader import load_config

@@ -60,7 +60,7 @@ def train_command(workdir, data, steps: int, extra: tuple[str, ...] = ()) -> lis
 def environment(devices: int) -> dict[str, str]:
     return {
         **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}",
         "DGCMJAX_ALLOCATOR": "system",
         "PYTHONPATH": str(REPO),
     }

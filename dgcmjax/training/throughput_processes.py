@@ -129,7 +129,9 @@ def _run(
     runs); the reports of the processes that print one (the main one, or each independent one)."""
     env = {
         **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices_each}",
+        # the caller's own flags kept: the device count is appended (XLA takes the last)
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
+        f"--xla_force_host_platform_device_count={devices_each}",
         "PYTHONPATH": str(REPO),
     }
     port = str(_free_port())
