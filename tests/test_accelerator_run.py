@@ -12,13 +12,13 @@ from conftest import REPO
 
 from dgcmjax.network.loading import load_model
 
-# The call's limit: the run's own margin (60 s), generation and the bench (about 90 s alone on
-# two cores, most of it compiling; 185 s measured beside the suite's other worker) and training's
+# The call's limit: the run's own margin (60 s), generation and the bench (about 70 s alone on
+# two cores, most of it compiling; 140 to 240 s beside the suite's other worker) and training's
 # start, evaluation and export (about 30 s). RESERVE_S, held back for the last of these, leaves
-# the steps a few seconds or none (then the run's minimum of 2): the budget's arithmetic runs
-# without minutes of training that test nothing more.
-MINUTES = 4.5
-RESERVE_S = 120
+# the steps nothing (then the run's minimum of 2): the budget's arithmetic runs without minutes
+# of training that test nothing more, and a loaded machine still finishes within the limit.
+MINUTES = 6.5
+RESERVE_S = 300
 
 
 @pytest.mark.slow  # about two minutes: every stage of the run
