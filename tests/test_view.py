@@ -59,9 +59,9 @@ def chromium() -> str:
 
 def screenshot(url: str, out: Path, accept, tries: int = 5) -> np.ndarray:
     """(H, W, 3) uint8 screenshot of ``url`` in headless Chromium (software WebGL), taken again
-    (up to ``tries`` times) until ``accept(image)`` holds: a browser started on a loaded machine
-    (the suite's other workers) can give up before the page has drawn. Every browser process is
-    killed before returning."""
+    (up to ``tries`` times, each with more page time) until ``accept(image)`` holds: a browser
+    started on a loaded machine (the suite's other workers) can give up before the page has
+    drawn. Every browser process is killed before returning."""
     image = None
     for attempt in range(tries):
         png = out / f"shot-{attempt}.png"
@@ -79,7 +79,10 @@ def screenshot(url: str, out: Path, accept, tries: int = 5) -> np.ndarray:
             "--use-angle=swiftshader",  # WebGL on the CPU: without these two headless Chromium
             "--enable-unsafe-swiftshader",  # falls back to a slow, deprecated path or none
             f"--window-size={WINDOW[0]},{WINDOW[1]}",
-            "--virtual-time-budget=20000",  # ms of page time to load, connect and draw
+            # ms of page time to load, connect and draw: more at each try, for a server slowed
+            # by a loaded machine (a shot taken before the server's messages
+            # have all arrived shows an empty panel and pale colours)
+            f"--virtual-time-budget={20000 * (attempt + 1)}",
             f"--screenshot={png}",
             url,
         ]
