@@ -1,6 +1,6 @@
 """keep_bottom (robot/footprint.py) on analytic scenes: a table plane intersected with the pixel
 rays and boxes ray-cast by Open3D (tests/raycast.py), so every pixel's surface and height is
-known independently of the segmentation."""
+known independently of the segmentation; and the offline experiments' rendered views take it on."""
 
 from __future__ import annotations
 
@@ -119,3 +119,15 @@ def test_a_band_pixel_cut_off_from_the_cluster_stays_out():
     assert seen[r, c] and 0.0005 < at[r, c, 2] < BAND
     assert not cut.mask[r, c]
     assert (cut.mask & ~plain).sum() >= len(rows) - 9
+
+
+def test_the_offline_views_keep_the_bottom_when_asked():
+    """``evaluate.py offline`` and ``semantic`` take ``--config.keep_bottom`` through their views:
+    the same rendered depth, and the mask with the bottom holds the one without plus more."""
+    from render.objects import make_procedural
+    from robot.experiments.offline import table_views
+
+    can = make_procedural("can", 5, seed=0)
+    ((plain,),), ((kept,),) = (table_views([can], 1, seed=3, keep_bottom=k) for k in (False, True))
+    assert np.array_equal(plain.depth, kept.depth)
+    assert not (plain.mask & ~kept.mask).any() and kept.mask.sum() > plain.mask.sum()

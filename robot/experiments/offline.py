@@ -18,11 +18,16 @@ from robot.segmentation import SegmentationError
 
 
 def table_views(
-    objects: Sequence[ObjectModel], views: int, seed: int, kind: str = "top", noise: bool = False
+    objects: Sequence[ObjectModel],
+    views: int,
+    seed: int,
+    kind: str = "top",
+    noise: bool = False,
+    keep_bottom: bool = False,
 ):
     """``views`` annotated head-camera views of each object on the table
     (``dgcmjax.experience.offline`` View rows, one list per object), seen (through the sensor
-    model with ``noise``) and segmented as trial inputs are. Views whose segmentation fails are
+    model with ``noise``) and segmented as trial inputs are (``keep_bottom`` as a trial's). Views whose segmentation fails are
     replaced by new poses."""
     from dgcmjax.experience.offline import View
 
@@ -31,7 +36,7 @@ def table_views(
         scene, rows, attempt = Scene(obj), [], 0
         while len(rows) < views and attempt < 3 * views:
             try:
-                v = annotated_view(scene, seed + 7919 * k + attempt, kind, noise)
+                v = annotated_view(scene, seed + 7919 * k + attempt, kind, noise, keep_bottom)
             except SegmentationError:
                 attempt += 1
                 continue
@@ -66,7 +71,9 @@ def run_offline(
 
     model = load_model(model_path)
     objects = protocol_objects(config.offline_objects, config.target_instances, config.library_seed)
-    per_object = table_views(objects, views, config.seed, noise=config.depth_noise)
+    per_object = table_views(
+        objects, views, config.seed, noise=config.depth_noise, keep_bottom=config.keep_bottom
+    )
     settings = transfer_settings(config)
     curves: dict[str, dict[str, list]] = {}
     for database in ("same-class", "all"):
@@ -81,6 +88,8 @@ def run_offline(
         "accuracy": curves,
         "transfer_matrix": {"objects": ids, "accuracy": matrix.tolist()},
         "views_per_instance": views,
+        "depth_noise": bool(config.depth_noise),
+        "keep_bottom": bool(config.keep_bottom),
     }
     plot_offline(summary, Path(out) / "offline.png")
     summary["plot"] = str(Path(out) / "offline.png")

@@ -73,15 +73,15 @@ def annotations_in_camera(scene: Scene, kinds: Sequence[str]) -> list[tuple[np.n
 
 
 def annotated_view(
-    scene: Scene, seed: int, kind: str = "top", noise: bool = False
+    scene: Scene, seed: int, kind: str = "top", noise: bool = False, keep_bottom: bool = False
 ) -> AnnotatedView:
     """A view of the object on the table with its canonical (first) grasp of ``kind`` (through
-    the sensor model with ``noise``).
+    the sensor model with ``noise``; the segmentation keeping the bottom with ``keep_bottom``).
 
     Raises:
         SegmentationError: the object could not be segmented.
     """
-    observation = observe_on_table(scene, seed, noise)
+    observation = observe_on_table(scene, seed, noise, keep_bottom)
     grasp = annotation_grasp(scene.obj, kind)
     T_cam = camera_from_object(scene) @ grasp.T_obj_grasp
     return AnnotatedView(observation, T_cam, grasp.width, scene.obj.object_id, scene.obj.class_name)

@@ -37,7 +37,7 @@ def handle_views(
     """
     views = config.semantic_views_per_mug
     while True:
-        rows = table_views([mug], views, seed, "handle", config.depth_noise)[0]
+        rows = table_views([mug], views, seed, "handle", config.depth_noise, config.keep_bottom)[0]
         visible = [v for v in rows if handle_visible(v, crop_size)]
         if len(visible) >= needed:
             return visible, len(rows)
@@ -97,4 +97,5 @@ def run_semantic(config: ml_collections.ConfigDict, model_path: str) -> dict:
         "transfer": dataclasses.asdict(settings),
         "views_per_mug": [taken for _, taken in found],
         "depth_noise": bool(config.depth_noise),
+        "keep_bottom": bool(config.keep_bottom),
     }
