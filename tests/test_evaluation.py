@@ -2,10 +2,19 @@
 
 import json
 
+import numpy as np
 import pytest
+from test_experience_db import FINGERPRINT, D, S, random_group
 
+from dgcmjax.experience.database import ExperienceDB
 from robot.experiments.incremental import attempts_needed, second_success_rate
-from robot.experiments.records import RecordLog, format_table, settings_path, success_table
+from robot.experiments.records import (
+    RecordLog,
+    forget_unrecorded,
+    format_table,
+    settings_path,
+    success_table,
+)
 from robot.trial import TrialRecord
 
 
@@ -25,6 +34,26 @@ def test_record_log_resumes_and_ignores_a_torn_last_line(tmp_path):
     again.append(record("can-005/2", "can", True))
     assert json.loads(path.read_text().splitlines()[-1])["trial_id"] == "can-005/2"
     assert len(RecordLog(path).records) == 3
+
+
+def test_a_resumed_run_forgets_what_its_unrecorded_trials_stored(tmp_path):
+    """Grasps stored by a trial (or a scene's attempt) whose record was never written go; those
+    of recorded trials, of other runs' trials (the prior's) and annotations stay."""
+    log = RecordLog(tmp_path / "clutter.jsonl")
+    log.append(record("pile/1", "can", False, "slipped"))
+    log.append(record("can-005/4", "can", True))
+    kept = ["trial:pile/1/0", "trial:can-005/4", "trial:prior:can-000:0", "annotation:can-000:0:1"]
+    gone = ["trial:pile/10/0", "trial:packed/1/2", "trial:pile/2/0", "trial:can-005/5"]
+    rng = np.random.default_rng(0)
+    with ExperienceDB.create(tmp_path / "db", FINGERPRINT, D, S) as db:
+        for source in kept + gone:
+            rows = random_group(rng, size=2)
+            for row in rows:
+                row.source = source
+            db.add_group(rows)
+        assert forget_unrecorded(db, log, ("pile/", "packed/", "can-005/")) == len(gone)
+        assert sorted(g.source for g in db.groups()) == sorted(kept)
+        assert forget_unrecorded(db, log, ("pile/", "packed/", "can-005/")) == 0
 
 
 def test_a_record_log_resumes_only_under_the_settings_it_was_started_with(tmp_path):

@@ -40,6 +40,7 @@ from robot.experiments.prior_experience import (
 from robot.experiments.records import (
     ATTEMPT_FIELDS,
     RecordLog,
+    forget_unrecorded,
     protocol_objects,
     run_settings,
     transfer_settings,
@@ -198,6 +199,8 @@ def run_clutter(
     if learn:
         prior, store = store, learning_copy(store, model, model_path, out / f"{stem}-experiences")
         prior.close()
+        # failures stored by a scene killed before its record: it runs again from its start
+        forget_unrecorded(store, log, tuple(f"{kind}/" for kind in KINDS))
         memory = FailureMemory(model, store, settings=transfer_settings(config))
     method = make_method(method_name, model, store, transfer_settings(config))
     frames: list[np.ndarray] = []

@@ -25,6 +25,7 @@ from robot.experiments.prior_experience import (
 from robot.experiments.records import (
     INCREMENTAL_FIELDS,
     RecordLog,
+    forget_unrecorded,
     protocol_objects,
     run_settings,
     transfer_settings,
@@ -91,6 +92,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
         db = open_or_create_database(directory / "experiences", model, Path(model_path))
         if len(db) == 0:
             db.import_file(snapshot)
+        forget_unrecorded(db, log, (f"{obj.object_id}/",))  # what a killed attempt stored
         baseline = make_method(config.incremental_baseline)
         method = IncrementalMethod(
             DgcmMethod(model, db, transfer_settings(config)), baseline, config.switch_distance

@@ -223,3 +223,20 @@ def stage_medians(records: Sequence[dict]) -> dict[str, float]:
         for name, seconds in r.get("seconds", {}).items():
             stages[name].append(seconds)
     return {name: round(float(np.median(v)), 3) for name, v in stages.items()}
+
+
+def forget_unrecorded(db, log: RecordLog, prefixes: Sequence[str]) -> int:
+    """Remove from ``db`` every grasp that a trial of ``log`` stored (source ``trial:<id>`` or
+    ``trial:<id>/<attempt>``, ``<id>`` starting with one of ``prefixes``) and whose record the
+    log never got: a run killed mid-trial runs that trial again from its start, which stores it
+    anew. Returns how many grasps went."""
+    removed = 0
+    for group in db.groups():
+        trial = (group.source or "").removeprefix("trial:")
+        if trial == (group.source or "") or not trial.startswith(tuple(prefixes)):
+            continue
+        parts = trial.split("/")
+        if not any("/".join(parts[:n]) in log.records for n in range(1, len(parts) + 1)):
+            db.remove_group(group.group)
+            removed += 1
+    return removed
