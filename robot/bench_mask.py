@@ -30,9 +30,9 @@ from scipy.ndimage import binary_dilation
 
 from configs.loader import load_config
 from render.camera import pixel_rays
+from render.checkout import commit
 from robot.experiments.records import protocol_objects
 from robot.experiments.trials import seed_indices, trial_seed
-from robot.ik_bench import _git
 from robot.scene import Scene
 from robot.segmentation import SegmentationError, segment_object
 from robot.trial import observe
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     started = time.perf_counter()
     report = {
-        "commit": _git("rev-parse", "--short=12", "HEAD"),
+        "commit": commit(),
         "config": args.config,
         **benchmark(config, args.objects or config.objects, args.poses or config.poses_per_object),
         "seconds": None,

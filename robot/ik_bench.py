@@ -143,6 +143,7 @@ def benchmark() -> dict:
 
 
 def _git(*args: str) -> str:
+    """``git -C REPO ARGS``'s output (its own: this file also runs on older commits' worktrees)."""
     done = subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(done.stderr.strip().splitlines()[-1] if done.stderr else "git failed")

@@ -230,7 +230,8 @@ def run_reference(checkout: Path, model_path: Path, db_dir: Path, queries: list,
 
 
 def git_commit(directory: Path) -> str:
-    """``git rev-parse --short HEAD`` of a checkout ('unknown' outside git)."""
+    """``git rev-parse --short HEAD`` of a checkout ('unknown' outside git; its own, as this file
+    also runs on older checkouts)."""
     done = subprocess.run(
         ["git", "-C", str(directory), "rev-parse", "--short", "HEAD"],
         capture_output=True,
