@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every probe of the reliability round (docs/reliability.md, issue 30) in a few minutes: each is
+# Every probe of the reliability round (docs/reliability.md) in a few minutes: each is
 # the test that reproduces one defect, run against this checkout. The next round starts here:
 # add its probes below. About 5 minutes on two cores; --quick leaves out the three slow ones
 # (two multi-process kills, a loader worker killed mid-run), about 2 minutes less.

@@ -326,8 +326,8 @@ def _set(path, value):
         (_set(["objects", 0, "symmetry"], "spherical"), "objects[0].symmetry"),
         (_set(["format"], 2), "format"),
         (lambda m: m.pop("objects"), "objects"),
-        # Fields that disagree with the manifest's own config, or that it never has (issue 30,
-        # item 11: fx doubled and an unknown key were accepted, and training ran on them).
+        # Fields that disagree with the manifest's own config, or that it never has (fx
+        # doubled and an unknown key were accepted, and training ran on them).
         (lambda m: m["intrinsics"].update(fx=2 * m["intrinsics"]["fx"]), "intrinsics"),
         (_set(["intrinsics", "skew"], 0.0), "intrinsics"),
         (_set(["crop_size"], 64), "crop_size"),

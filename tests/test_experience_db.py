@@ -360,8 +360,8 @@ def _mutations():
         "other class": (set_field("class_name", "bowl"), "differs"),
         "skips without code": (set_field("code", None), "skips"),
         "negative width": (set_field("width", -0.01), "width"),
-        # Rows that can never yield a grasp (issue 18, item 4), and labels that would print raw
-        # terminal controls (item 9).
+        # Rows that can never yield a grasp and labels that would print raw
+        # terminal controls.
         "zero width": (set_field("width", 0.0), r"0 < width <= 0.135"),
         "wider than the hand": (set_field("width", 0.2), r"0 < width <= 0.135 \(the hand"),
         "grasp 50 m away": (
@@ -610,7 +610,7 @@ CRAFTED = {
 
 @pytest.mark.parametrize("crafted", list(CRAFTED))
 def test_import_validates_every_row_as_add_does(db, tmp_path, crafted):
-    """A crafted export (issue 18, item 2) is refused row by row, naming the group and field, and
+    """A crafted export is refused row by row, naming the group and field, and
     the target keeps what it had; the export's valid groups alone import once it is fixed."""
     rng = np.random.default_rng(20)
     for _ in range(3):
@@ -712,8 +712,8 @@ print("ok", flush=True)
 
 
 def test_first_writers_racing_on_a_new_database_both_store_their_grasp(tmp_path):
-    """Two processes open_or_create one new directory at the same instant (issue 18, item 3;
-    five directories, a race each): both succeed and both grasps are stored."""
+    """Two processes open_or_create one new directory at the same instant (five
+    directories, a race each): both succeed and both grasps are stored."""
     directories = [str(tmp_path / f"race{k}") for k in range(5)]
     code = _FIRST_WRITER.format(tests=str(TESTS))
     start = time.time() + 2.0  # after both interpreters have imported numpy and the database
@@ -795,7 +795,7 @@ def _read_as_other_user(copy: Path, writable_copy: Path) -> str:
 
 @pytest.mark.parametrize("copied", ["closed", "open writer (-wal, -shm)", "-wal without -shm"])
 def test_a_database_on_a_read_only_medium_opens_read_only(db, tmp_path, copied):
-    """A database copied to a directory this process cannot write (issue 18, item 5) opens
+    """A database copied to a directory this process cannot write opens
     read-only and answers queries; writes are refused saying why. A copy whose WAL holds commits
     but lacks its -shm cannot be read without losing them: a clear error instead."""
     import shutil
@@ -832,7 +832,7 @@ def test_a_database_on_a_read_only_medium_opens_read_only(db, tmp_path, copied):
 def test_export_to_a_full_disk_names_the_output_and_keeps_the_old_export(
     db, tmp_path, monkeypatch, capsys, fault
 ):
-    """A full disk while exporting (issue 18, item 7) is reported against the output file and
+    """A full disk while exporting is reported against the output file and
     its disk, never the source; no temporary file is left and an earlier export is untouched."""
     import errno
 

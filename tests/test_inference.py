@@ -273,8 +273,8 @@ BROKEN_MODEL_FILES = {
 
 @pytest.mark.parametrize("case", list(BROKEN_MODEL_FILES))
 def test_broken_model_files_are_refused_on_open_naming_the_array_or_field(tmp_path, case):
-    """A model file whose arrays do not fit its config, or whose config is broken (issue 18,
-    item 6), is a ModelFileError on opening, for both backends, naming what is wrong, instead
+    """A model file whose arrays do not fit its config, or whose config is broken, is a
+    ModelFileError on opening, for both backends, naming what is wrong, instead
     of a broadcast ValueError or a JSONDecodeError later."""
     change, message = BROKEN_MODEL_FILES[case]
     path = _rewritten(tmp_path, change)

@@ -98,7 +98,7 @@ def _workers() -> list[int]:
 def test_a_killed_worker_is_replaced_and_its_batches_made_again(
     sampler, handover, monkeypatch, capfd
 ):
-    """Issue 30, item 3: a worker killed by SIGKILL (the OOM killer, say) ended training in a
+    """A worker killed by SIGKILL (the OOM killer, say) ended training in a
     ``BrokenProcessPool`` traceback. New workers take over and make the batches in flight
     again: every batch is still the sampler's batch of its step, in step order, and stderr says
     in one line which worker died and how."""

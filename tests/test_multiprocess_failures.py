@@ -1,5 +1,5 @@
-"""A multi-process run that cannot go on ends every process in one line, within a bounded time
-(issue 30, items 8-10): a process that never arrives, a coordinator port in use, processes
+"""A multi-process run that cannot go on ends every process in one line, within a bounded time:
+a process that never arrives, a coordinator port in use, processes
 started with another process count or config, a process killed mid-run. The coordinator listens
 on the --coordinator address (or --bind) only. Every run is ``python train.py`` on 127.0.0.1,
 so what is checked is what a user sees: exit codes, stderr, listening sockets."""
@@ -101,7 +101,7 @@ def listeners(port: int) -> set[str]:
 
 
 def test_lone_processes_listen_where_told_and_end_in_one_line(tmp_path):
-    """Issue 30, items 8 and 9: with ``--coordinator 127.0.0.1:PORT`` the coordinator listened on
+    """With ``--coordinator 127.0.0.1:PORT`` the coordinator listened on
     every interface (``*:PORT``), and a process whose peers never came waited JAX's 300 s, then
     aborted with a stack dump. It listens on 127.0.0.1 only (or the ``--bind`` address), and
     ends after ``--init-timeout`` with one line saying who did not join; so does a process
@@ -156,7 +156,7 @@ def test_lone_processes_listen_where_told_and_end_in_one_line(tmp_path):
 
 
 def test_a_coordinator_port_in_use_is_refused_in_one_line(tmp_path):
-    """Issue 30, item 8: a coordinator port already in use made process 0 segfault once. It is
+    """A coordinator port already in use made process 0 segfault once. It is
     refused before the runtime binds, exit 2."""
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
@@ -190,7 +190,7 @@ def test_a_coordinator_port_in_use_is_refused_in_one_line(tmp_path):
     ids=["process-count", "config"],
 )
 def test_processes_started_differently_refuse_to_run_together(tmp_path, second, messages):
-    """Issue 30, item 10: process 0 with ``--num-processes 2`` and process 1 with 3 trained
+    """Process 0 with ``--num-processes 2`` and process 1 with 3 trained
     together as 2 processes. Every process compares the others' process count, config
     fingerprint and code fingerprint at the start, and each refuses in one line, exit 2."""
     port = free_port()
@@ -333,7 +333,7 @@ def _logged(workdir: Path) -> int:
 @pytest.mark.slow  # two pairs of processes compiling the step: two to four minutes
 @pytest.mark.parametrize("killed", [1, 0], ids=["process-1", "coordinator"])
 def test_a_process_killed_mid_run_ends_the_other_in_one_line(tmp_path, tiny64, killed):
-    """Issue 30, item 8: killing process 1 ended process 0 after 73 s in a JaxRuntimeError and
+    """Killing process 1 ended process 0 after 73 s in a JaxRuntimeError and
     a C++ check-failure abort with a stack dump (exit 134); killing the coordinator aborted
     process 1 at once. The other process now ends within ``--peer-timeout`` (10 s here) and a
     margin, exit 1, with one line naming the lost process."""

@@ -134,7 +134,7 @@ def test_preprocess_accepts_uint16_millimetres_and_nan_holes():
         (lambda d, m: (d * 1e6, m), "check its units"),
         (lambda d, m: (d / 100, m), "check its units"),
         (lambda d, m: (np.round(d).astype(np.uint16), m), "integer depth is read as millimetres"),
-        # Not real-valued (issue 30, item 4): the mask passed as depth was read as 1 m.
+        # Not real-valued: the mask passed as depth was read as 1 m.
         (lambda d, m: (m, m), r"holds booleans \(is it a mask\?\)"),
         (lambda d, m: (d.astype(np.complex64), m), "holds complex numbers"),
         (lambda d, m: (d.astype("datetime64[s]").astype("timedelta64[s]"), m), "timedelta64"),
@@ -167,7 +167,7 @@ def test_missing_intrinsics_is_a_clear_error():
 
 
 def test_a_camera_that_puts_the_object_out_of_range_is_refused():
-    """Issue 30, item 4: a principal point outside the image, or one at its corner with a 10 px
+    """A principal point outside the image, or one at its corner with a 10 px
     focal length (the object then lies ~20 m to the side of a 0.5 m depth), is refused naming
     the intrinsics; the same image with its own camera is accepted."""
     depth, mask = full_sphere_image()

@@ -177,7 +177,7 @@ GOOD_K = f"{HSR_HEAD.fx},{HSR_HEAD.fy},{HSR_HEAD.cx},{HSR_HEAD.cy}"
 def test_impossible_cameras_and_depths_are_refused_in_one_line(
     tmp_path, database, views, capsys, depth_file, intrinsics, extra, message
 ):
-    """Issue 30, items 4 and 5: each of these gave a grasp (or a traceback) and now is one line
+    """Each of these gave a grasp (or a traceback) and now is one line
     ``error: ...`` naming the input and what is valid, exit 2, nothing written. A principal point
     far outside the 640 x 480 image put the best grasp 78 m to the side; a principal point at
     the image's corner with a 10 px focal length puts the object ~40 m away; a boolean array
@@ -289,7 +289,7 @@ def test_float_millimetres_are_refused_by_propose_and_remember(tmp_path, databas
 def test_a_full_disk_while_writing_the_picture_is_one_message_and_leaves_no_temporary(
     tmp_path, database, views, capsys, monkeypatch
 ):
-    """propose --png on a full disk (issue 18, item 7): exit 2 with one line naming the file and
+    """propose --png on a full disk: exit 2 with one line naming the file and
     the disk, no traceback, no ``*.tmp-*`` left; the JSON written before it is whole."""
     import errno
     import os
@@ -353,7 +353,7 @@ def test_remember_then_propose_from_the_command_line(tmp_path, views, capsys):
     (tmp_path / "bad.json").write_text('{"width": 0.05}')
     assert remember.main([*args, "--grasp", str(tmp_path / "bad.json")]) == 2
     assert "T_cam_grasp" in capsys.readouterr().err
-    # Grasps that could never be proposed (issue 18, item 4): off the object, wider than the hand.
+    # Grasps that could never be proposed: off the object, wider than the hand.
     away = stored.T_cam_grasp.copy()
     away[:3, 3] += [0.0, 0.0, 0.5]
     for T, width, message in [

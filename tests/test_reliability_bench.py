@@ -1,4 +1,4 @@
-"""The inference bench's backend comparison (issue 18, item 10): by experience, not by rank.
+"""The inference bench's backend comparison: by experience, not by rank.
 
 The numpy and JAX backends' descriptors of a query differ by float32 rounding, so two stored
 experiences whose distances to the query differ by less than that come back in either order;

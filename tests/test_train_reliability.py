@@ -1,5 +1,5 @@
 """The training command under failure: a tampered dataset, a killed trainer, a killed loader
-worker (issue 30, items 2, 3, 7 and 11). Each run is ``python train.py`` in a subprocess on the
+worker. Each run is ``python train.py`` in a subprocess on the
 smoke network and a 40-sample 64 px dataset, so what is checked is what a user sees: the exit
 code, stderr, and the processes and shared memory left behind."""
 
@@ -104,7 +104,7 @@ def _short_samples(root: Path) -> str:
     ids=["truncated-shard", "manifest-poses", "manifest-fx", "short-samples", "short-in-workers"],
 )
 def test_a_tampered_dataset_ends_training_in_one_line(tmp_path, tiny64, tamper, workers):
-    """Issue 30, items 7 and 11: a truncated shard or an edited manifest ended training in
+    """A truncated shard or an edited manifest ended training in
     tracebacks (a ShardError, a DatasetError) with exit 1; a manifest whose intrinsics disagree
     with its config (fx doubled, an unknown key) was trained on. Each is now one line ``error:
     ...`` naming the file and the fix, exit 2, whether the loader reads in its thread or in
@@ -248,7 +248,7 @@ def _parent(pid: int) -> int:
 
 
 def test_a_killed_trainer_leaves_no_process_and_no_shared_memory(tmp_path, tiny64):
-    """Issue 30, item 2: after ``kill -9`` of a trainer with two loader workers, the fork
+    """After ``kill -9`` of a trainer with two loader workers, the fork
     server, both workers and the resource tracker lived on (parent PID 1) holding 4 ``psm_*``
     blocks and 5 semaphores in /dev/shm. Within 5 s of the kill, nothing the trainer started is
     alive and every /dev/shm entry made during the run is gone."""
@@ -287,7 +287,7 @@ def _losses(workdir: Path) -> dict[int, float]:
 
 @pytest.mark.slow  # two training runs of 24 steps with compilation: about a minute
 def test_a_killed_loader_worker_is_replaced_and_the_run_follows_its_trajectory(tmp_path, tiny64):
-    """Issue 30, item 3: a loader worker SIGKILLed mid-run ended training in a
+    """A loader worker SIGKILLed mid-run ended training in a
     ``BrokenProcessPool`` traceback, exit 1. New workers make the batches in flight again: the
     run finishes with exit 0, stderr names the dead worker in one line, and every logged loss is
     the uninterrupted run's (a batch is a function of its step)."""

@@ -456,7 +456,7 @@ print("stale", code, json.loads(Path(stale, "config.json").read_text())["batch_p
 
 
 def test_a_batch_that_does_not_divide_over_the_devices_fails_first(tmp_path):
-    """Issue 18, item 8: on 3 devices, 8 + 8 pairs are refused (exit 2, one message) before the
+    """On 3 devices, 8 + 8 pairs are refused (exit 2, one message) before the
     dataset is generated or the step compiled, and nothing is written to the workdir; a workdir
     whose config.json has no checkpoint behind it is taken over by another config instead of
     being refused as one that "holds checkpoints"."""

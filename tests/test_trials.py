@@ -226,7 +226,7 @@ def test_a_run_of_some_protocol_objects_repeats_the_protocols_trials():
 def test_a_resume_under_another_protocol_is_refused_and_a_subset_repeats_its_seeds(
     tmp_path, capsys
 ):
-    """Issue 30, item 1, its command pair: the smoke protocol (can, mug) with one pose, then
+    """A command pair: the smoke protocol (can, mug) with one pose, then
     ``--config.objects=mug --config.poses_per_object=2`` into the same --out. The second used to
     run ``mug-005/1`` with seed 1 (the mug first in its protocol) beside ``mug-005/0`` with seed
     1009 (second in the first one), exit 0. It is refused, naming ``objects``, and the log is

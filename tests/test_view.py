@@ -350,7 +350,7 @@ def test_the_view_command_turns_bad_input_into_one_message(proposal_run, tmp_pat
         check_address("192.0.2.1", 0)  # TEST-NET-1: never this machine's address
 
 
-CRAFTED = {  # issue 30, item 6: each was a traceback (or a view of a 0-focal-length camera)
+CRAFTED = {  # each was a traceback (or a view of a 0-focal-length camera)
     "intrinsics-short": (("query", "intrinsics"), [1, 2, 3], "four numbers fx, fy, cx, cy"),
     "intrinsics-text": (("query", "intrinsics"), "abc", "intrinsics must be a list"),
     "intrinsics-number": (("query", "intrinsics"), 5, "intrinsics must be a list"),
