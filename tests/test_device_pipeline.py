@@ -276,7 +276,8 @@ def test_views_over_the_budget_go_in_windows_or_are_refused(smoke_data, tmp_path
 
 TWO_DEVICES = r"""
 import os
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+flags = os.environ.get("XLA_FLAGS", "")  # the suite's own flags, kept
+os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=2"
 import collections, json, re, sys
 import jax, numpy as np
 from configs.loader import load_config

@@ -340,7 +340,8 @@ def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(smoke_da
 
 DEVICES_SCRIPT = r"""
 import os
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+flags = os.environ.get("XLA_FLAGS", "")  # the suite's own flags, kept
+os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=8"
 import functools, sys
 import jax, numpy as np
 from configs.loader import load_config
@@ -436,7 +437,8 @@ def test_one_and_eight_devices_compute_the_same_gradients(smoke_data):
 
 UNEVEN_SCRIPT = r"""
 import os
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=3"
+flags = os.environ.get("XLA_FLAGS", "")  # the suite's own flags, kept
+os.environ["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=3"
 import json, sys
 from pathlib import Path
 from dgcmjax.commands import train
