@@ -117,6 +117,33 @@ def test_incremental_stores_successes_and_switches_to_experience_when_near(tmp_p
     assert Image.open(summary["plot"]).format == "PNG"
 
 
+def test_same_pose_attempts_repeat_the_scene_and_a_deterministic_baseline_repeats_its_grasp(
+    tmp_path, monkeypatch
+):
+    """``--config.incremental_same_pose=True``: every attempt on an object runs from its first
+    attempt's seed, so the height map (no randomness, nothing learnt: DGCM-Net never takes over
+    and no failure is stored) executes the same grasp, to the bit, and meets the same outcome."""
+    monkeypatch.setattr(
+        incremental,
+        "attempts_needed",
+        functools.partial(incremental.attempts_needed, window=1),
+    )
+    out, summary_path = tmp_path / "incremental", tmp_path / "incremental.json"
+    flags = ["--config.incremental_attempts=2", "--config.experience_grasps=top"]
+    flags += ["--config.incremental_same_pose=True", "--config.learn_from_failures=False"]
+    flags += ["--config.incremental_baseline=heightmap", "--config.switch_distance=0"]
+    run("incremental", "--out", str(out), "--json", str(summary_path), *flags)
+    summary = json.loads(summary_path.read_text())
+    assert summary["same_pose"] is True
+    (object_id,) = summary["objects"]
+    lines = (out / "incremental" / object_id / "attempts.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert len(records) >= 2 and {r["proposer"] for r in records} == {"heightmap"}
+    assert len({r["seed"] for r in records}) == 1
+    assert all(r["T_world_grasp"] == records[0]["T_world_grasp"] for r in records)
+    assert len({r["success"] for r in records}) == 1
+
+
 def test_a_trial_video_is_an_animation_of_the_trial(tmp_path):
     """One heightmap trial of the smoke can with ``--video``: the GIF holds the frames the
     trial's observer rendered (480 x 360), and the robot moves, so they are not all alike."""

@@ -45,6 +45,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.incremental_objects = "pitcher,jar,tape"  # comma-separated class names
     c.incremental_instances = (5,)  # instance indices of each class
     c.incremental_attempts = 12  # attempts an object at least
+    # bool: every attempt on an object starts from its first attempt's pose and sensor noise (a
+    # hard object retried where it lies), instead of a new pose each attempt
+    c.incremental_same_pose = False
     # The baseline until DGCM-Net takes over: antipodal (the paper's GPD); the height map where
     # it proposes nothing (a flat tape roll).
     c.incremental_baseline = "antipodal,heightmap"

@@ -3,7 +3,9 @@ nearest feature distance drops below a threshold, then DGCM-Net (the baseline ag
 attempt after a DGCM-Net failure); every success is stored; at least
 ``incremental_attempts`` attempts, and on until ten follow the second success. With
 ``learn_from_failures`` every failed attempt is stored too, as a negative experience, and the
-candidates that repeat a stored failure are tried last (:mod:`robot.failure_aware`)."""
+candidates that repeat a stored failure are tried last (:mod:`robot.failure_aware`). With
+``incremental_same_pose`` every attempt on an object starts from the same pose and noise (its
+first attempt's seed): a failure repeats unless something learnt changes the grasp."""
 
 from __future__ import annotations
 
@@ -80,6 +82,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
     learn = bool(config.learn_from_failures)
     summary: dict = {
         "switch_distance": config.switch_distance,
+        "same_pose": bool(config.incremental_same_pose),
         "learn_from_failures": learn,
         "objects": {},
     }
@@ -113,7 +116,7 @@ def run_incremental(config: ml_collections.ConfigDict, model_path: str, out: Pat
                 successes.append(bool(done["success"]))
                 progress.update()
                 continue
-            seed = trial_seed(config, 500 + index, attempt)
+            seed = trial_seed(config, 500 + index, 0 if config.incremental_same_pose else attempt)
             record = run_trial(
                 scene,
                 method,

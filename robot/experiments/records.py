@@ -86,6 +86,7 @@ INCREMENTAL_FIELDS = (
     "incremental_baseline",
     "switch_distance",
     "learn_from_failures",
+    "incremental_same_pose",
 )
 #: The config fields the prior experience database (``OUT/experiences``) is built from.
 PRIOR_FIELDS = (
@@ -103,7 +104,11 @@ PRIOR_FIELDS = (
 )
 #: Fields added to the kept settings after results had kept theirs, with the value all earlier
 #: results were made at: a result that did not record one resumes while it is that value.
-ADDED_SETTINGS = {"keep_bottom": False, "learn_from_failures": False}
+ADDED_SETTINGS = {
+    "keep_bottom": False,
+    "learn_from_failures": False,
+    "incremental_same_pose": False,
+}
 
 
 def run_settings(config: ml_collections.ConfigDict, fields: Sequence[str], **extra) -> dict:
