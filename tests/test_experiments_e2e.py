@@ -70,26 +70,33 @@ def test_offline_reports_curves_and_a_transfer_matrix_that_agree(tmp_path):
     assert Image.open(summary["plot"]).format == "PNG"
 
 
-def test_incremental_stores_successes_and_switches_to_experience_when_near(tmp_path, monkeypatch):
-    """The smoke protocol's jar (a class absent from the prior experience of a can and a mug).
-
-    The stop rule is the real one with a window of 1 attempt after the second success instead
-    of 10 (tests/test_evaluation.py checks the rule itself), so 2 or 3 attempts. Checked: each
-    attempt follows the switching rule (DGCM-Net only when its nearest experience is nearer than
-    switch_distance), every success is stored in the object's database, and once one is, the
-    next attempt's nearest experience is nearer than the first attempt's, which saw only other
-    classes.
-    """
+def run_incremental(out, monkeypatch, *flags: str) -> dict:
+    """``evaluate.py incremental`` of the smoke protocol into ``out``, 2 attempts at least and
+    the real stop rule with a window of 1 attempt after the second success instead of 10
+    (tests/test_evaluation.py checks the rule itself): so 2 or 3 attempts; its summary."""
     monkeypatch.setattr(
         incremental,
         "attempts_needed",
         functools.partial(incremental.attempts_needed, window=1),
     )
-    out, summary_path = tmp_path / "incremental", tmp_path / "incremental.json"
-    flags = ["--config.incremental_attempts=2", "--config.experience_grasps=top"]
-    flags.append("--config.learn_from_failures=False")  # only successes are stored
-    run("incremental", "--out", str(out), "--json", str(summary_path), *flags)
-    summary = json.loads(summary_path.read_text())
+    summary_path = out.with_name(out.name + ".json")
+    base = ["--config.incremental_attempts=2", "--config.experience_grasps=top"]
+    run("incremental", "--out", str(out), "--json", str(summary_path), *base, *flags)
+    return json.loads(summary_path.read_text())
+
+
+def test_incremental_stores_successes_and_switches_to_experience_when_near(tmp_path, monkeypatch):
+    """The smoke protocol's jar (a class absent from the prior experience of a can and a mug).
+
+    2 or 3 attempts (:func:`run_incremental`). Checked: each
+    attempt follows the switching rule (DGCM-Net only when its nearest experience is nearer than
+    switch_distance), every success is stored in the object's database, and once one is, the
+    next attempt's nearest experience is nearer than the first attempt's, which saw only other
+    classes.
+    """
+    out = tmp_path / "incremental"
+    # only successes are stored
+    summary = run_incremental(out, monkeypatch, "--config.learn_from_failures=False")
     (object_id,) = summary["objects"]
     jar = summary["objects"][object_id]
     assert jar["class_name"] == "jar"
@@ -123,17 +130,10 @@ def test_same_pose_attempts_repeat_the_scene_and_a_deterministic_baseline_repeat
     """``--config.incremental_same_pose=True``: every attempt on an object runs from its first
     attempt's seed, so the height map (no randomness, nothing learnt: DGCM-Net never takes over
     and no failure is stored) executes the same grasp, to the bit, and meets the same outcome."""
-    monkeypatch.setattr(
-        incremental,
-        "attempts_needed",
-        functools.partial(incremental.attempts_needed, window=1),
-    )
-    out, summary_path = tmp_path / "incremental", tmp_path / "incremental.json"
-    flags = ["--config.incremental_attempts=2", "--config.experience_grasps=top"]
-    flags += ["--config.incremental_same_pose=True", "--config.learn_from_failures=False"]
+    out = tmp_path / "incremental"
+    flags = ["--config.incremental_same_pose=True", "--config.learn_from_failures=False"]
     flags += ["--config.incremental_baseline=heightmap", "--config.switch_distance=0"]
-    run("incremental", "--out", str(out), "--json", str(summary_path), *flags)
-    summary = json.loads(summary_path.read_text())
+    summary = run_incremental(out, monkeypatch, *flags)
     assert summary["same_pose"] is True
     (object_id,) = summary["objects"]
     lines = (out / "incremental" / object_id / "attempts.jsonl").read_text().splitlines()
