@@ -88,15 +88,15 @@ def run_incremental(out, monkeypatch, *flags: str) -> dict:
 def test_incremental_stores_successes_and_switches_to_experience_when_near(tmp_path, monkeypatch):
     """The smoke protocol's jar (a class absent from the prior experience of a can and a mug).
 
-    2 or 3 attempts (:func:`run_incremental`). Checked: each
-    attempt follows the switching rule (DGCM-Net only when its nearest experience is nearer than
-    switch_distance), every success is stored in the object's database, and once one is, the
-    next attempt's nearest experience is nearer than the first attempt's, which saw only other
-    classes.
+    2 or 3 attempts (:func:`run_incremental`). Checked: each attempt follows the switching rule
+    (DGCM-Net only when its nearest experience is nearer than switch_distance), every success is
+    stored in the object's database, and once one is, the next attempt's nearest experience is
+    nearer than the first attempt's, which saw only other classes.
     """
     out = tmp_path / "incremental"
-    # only successes are stored
-    summary = run_incremental(out, monkeypatch, "--config.learn_from_failures=False")
+    summary = run_incremental(
+        out, monkeypatch, "--config.learn_from_failures=False"
+    )  # successes only
     (object_id,) = summary["objects"]
     jar = summary["objects"][object_id]
     assert jar["class_name"] == "jar"

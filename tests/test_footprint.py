@@ -1,6 +1,7 @@
 """keep_bottom (robot/footprint.py) on analytic scenes: a table plane intersected with the pixel
 rays and boxes ray-cast by Open3D (tests/raycast.py), so every pixel's surface and height is
-known independently of the segmentation; and the offline experiments' rendered views take it on."""
+known independently of the segmentation; and the offline experiments' rendered views take it
+on."""
 
 from __future__ import annotations
 

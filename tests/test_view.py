@@ -80,8 +80,8 @@ def screenshot(url: str, out: Path, accept, tries: int = 5) -> np.ndarray:
             "--enable-unsafe-swiftshader",  # falls back to a slow, deprecated path or none
             f"--window-size={WINDOW[0]},{WINDOW[1]}",
             # ms of page time to load, connect and draw: more at each try, for a server slowed
-            # by a loaded machine (a shot taken before the server's messages
-            # have all arrived shows an empty panel and pale colours)
+            # by a loaded machine (a shot taken before the server's messages have all arrived
+            # shows an empty panel and pale colours)
             f"--virtual-time-budget={20000 * (attempt + 1)}",
             f"--screenshot={png}",
             url,

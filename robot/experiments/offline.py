@@ -27,8 +27,8 @@ def table_views(
 ):
     """``views`` annotated head-camera views of each object on the table
     (``dgcmjax.experience.offline`` View rows, one list per object), seen (through the sensor
-    model with ``noise``) and segmented as trial inputs are (``keep_bottom`` as a trial's). Views whose segmentation fails are
-    replaced by new poses."""
+    model with ``noise``) and segmented as trial inputs are (``keep_bottom`` as a trial's). Views
+    whose segmentation fails are replaced by new poses."""
     from dgcmjax.experience.offline import View
 
     per_object = []

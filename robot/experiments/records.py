@@ -235,12 +235,11 @@ def forget_unrecorded(db, log: RecordLog, prefixes: Sequence[str]) -> int:
     ``trial:<id>/<attempt>``, ``<id>`` starting with one of ``prefixes``) and whose record the
     log never got: a run killed mid-trial runs that trial again from its start, which stores it
     anew. Returns how many grasps went."""
-    removed = 0
+    removed, runs = 0, tuple(f"trial:{prefix}" for prefix in prefixes)
     for group in db.groups():
-        trial = (group.source or "").removeprefix("trial:")
-        if trial == (group.source or "") or not trial.startswith(tuple(prefixes)):
+        if not (group.source or "").startswith(runs):
             continue
-        parts = trial.split("/")
+        parts = group.source.removeprefix("trial:").split("/")
         if not any("/".join(parts[:n]) in log.records for n in range(1, len(parts) + 1)):
             db.remove_group(group.group)
             removed += 1
